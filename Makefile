@@ -1,0 +1,34 @@
+# uva_jax: `make test` and `make demo` work on a fresh machine (they create .venv themselves).
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-$(shell cat constraints.txt setup.cfg | sha1sum | cut -c1-12)
+PYTEST_ARGS ?=
+
+.PHONY: install test lint demo lock clean
+
+$(STAMP): constraints.txt setup.cfg
+	@test -x $(PY) || $$(.ci/find_python.sh) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip setuptools wheel
+	$(PY) -m pip install -q -c constraints.txt -e ".[sim,data,test]"
+	@rm -f $(VENV)/.installed-*; touch $(STAMP)
+
+install: $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check uva_jax configs launch data_pipelines tests benchmarks
+	$(VENV)/bin/ruff format --check uva_jax configs launch data_pipelines tests benchmarks
+
+test: $(STAMP)
+	@set +e; $(PY) -m pytest -q -n 2 --dist loadfile $(PYTEST_ARGS) tests; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; exit 0; fi; exit $$rc
+
+demo: $(STAMP)
+	$(PY) -m uva_jax.cli.demo --out demo_out
+
+lock: $(STAMP)
+	(echo "# Pinned versions of every package in the test/dev environment (Python 3.12, CPU)."; \
+	 echo "# Regenerate: make lock"; $(PY) -m pip freeze --exclude-editable | grep -v '^uva') > constraints.txt
+
+clean:
+	rm -rf $(VENV) .pytest_cache demo_out

@@ -1,0 +1,35 @@
+"""UVA on PushT. Variants: ``paper`` (default; the official PushT model), ``small`` (one-GPU
+training run), ``tiny`` (CPU tests), ``pusht_m`` (multi-goal PushT, official model size).
+
+Usage: ``configs/uva_pusht.py:small`` plus dotted overrides, e.g. ``--config.model.trunk.width=384``.
+"""
+
+from __future__ import annotations
+
+from configs import common
+
+
+def get_config(arg: str | None = None):
+    a = common.parse_arg(arg)
+    variant = a.variant or "paper"
+    if variant not in ("paper", "small", "tiny", "pusht_m"):
+        raise ValueError(f"uva_pusht: unknown variant {variant!r} (paper|small|tiny|pusht_m)")
+    cfg = common.mlc.ConfigDict()
+    cfg.task = "pusht_m" if variant == "pusht_m" else "pusht"
+    cfg.variant = variant
+    cfg.seed = 42
+    cfg.data = common.data()
+    if variant in ("paper", "pusht_m"):
+        cfg.model = common.model()
+    elif variant == "small":
+        # 96x96 frames -> 128x128 -> 8x8 tokens per frame (256 tokens for 4 future frames).
+        cfg.model = common.model(
+            vae=common.vae(resolution=128, ch=64),
+            trunk=common.trunk("mar_base", width=256, encoder_depth=4, decoder_depth=4, num_heads=8),
+            video_head=common.head(clip_denoised=False, width=256, depth=3),
+            action_head=common.head(clip_denoised=True, width=256, depth=3),
+        )
+    else:
+        cfg.model = common.tiny_model()
+        cfg.data = common.data(horizon=8, pad_before=1, pad_after=1, frame_stride=2, frame_offset=1, n_obs_steps=4)
+    return cfg

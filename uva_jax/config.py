@@ -1,0 +1,269 @@
+"""Typed, frozen model configuration.
+
+Library code only ever sees these dataclasses; ml_collections ``ConfigDict`` files in ``configs/``
+are converted at the boundary by :func:`uva_config_from_dict` (see ``uva_jax.configs_io``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+TASK_MODES = (
+    "policy",
+    "video",
+    "forward_dynamics",
+    "inverse_dynamics",
+    "policy_planner",
+)
+"""The five UVA task modes, in a fixed order (index = mode id).
+
+Official code names: ``policy_model``, ``video_model``, ``dynamic_model``, ``inverse_model``,
+``full_dynamic_model``.
+"""
+
+OFFICIAL_MODE_NAMES = {
+    "policy_model": "policy",
+    "video_model": "video",
+    "dynamic_model": "forward_dynamics",
+    "inverse_model": "inverse_dynamics",
+    "full_dynamic_model": "policy_planner",
+}
+
+
+def canonical_mode(name: str) -> str:
+    """Map an official or our mode name to our canonical name; raise a clear error otherwise."""
+    name = OFFICIAL_MODE_NAMES.get(name, name)
+    if name not in TASK_MODES:
+        raise ValueError(
+            f"unknown task mode {name!r}; expected one of {TASK_MODES} "
+            f"(or official names {tuple(OFFICIAL_MODE_NAMES)})"
+        )
+    return name
+
+
+@dataclasses.dataclass(frozen=True)
+class VAEConfig:
+    """KL autoencoder (LDM/MAR KL-f16 layout)."""
+
+    resolution: int = 256  # frames are bilinearly resized to this square size before encoding
+    in_channels: int = 3
+    ch: int = 128
+    ch_mult: tuple[int, ...] = (1, 1, 2, 2, 4)
+    num_res_blocks: int = 2
+    attn_resolutions: tuple[int, ...] = (16,)  # encoder only; the decoder has none (official)
+    z_channels: int = 16
+    norm_groups: int = 32
+    dropout: float = 0.0
+    scale_factor: float = 0.2325
+    sample_posterior: bool = True  # official: posterior.sample(), also at inference
+    logvar_clip: tuple[float, float] = (-30.0, 20.0)
+
+    @property
+    def stride(self) -> int:
+        return 2 ** (len(self.ch_mult) - 1)
+
+    @property
+    def latent_size(self) -> int:
+        return self.resolution // self.stride
+
+
+@dataclasses.dataclass(frozen=True)
+class TrunkConfig:
+    """MAR-style bidirectional encoder/decoder transformer."""
+
+    width: int = 768
+    encoder_depth: int = 12
+    decoder_depth: int = 12
+    num_heads: int = 12
+    mlp_ratio: float = 4.0
+    ln_eps: float = 1e-6
+    attn_dropout: float = 0.1
+    proj_dropout: float = 0.1
+    remat: bool = False  # jax.checkpoint per block (official `grad_checkpointing`)
+
+
+@dataclasses.dataclass(frozen=True)
+class DiffusionHeadConfig:
+    """SimpleMLPAdaLN denoiser + Gaussian diffusion (IDDPM/DiT) settings for one head."""
+
+    width: int = 1024
+    depth: int = 6
+    train_steps: int = 1000
+    sample_steps: str = "100"  # respacing spec, as in the official code ("100", "16", "ddim25", ...)
+    noise_schedule: str = "cosine"
+    temperature: float = 0.95
+    clip_denoised: bool = False  # True for actions, False for video tokens (official)
+    batch_mul: int = 1  # MAR's diffusion_batch_mul (ignored by the official UVA code; honoured here)
+
+
+@dataclasses.dataclass(frozen=True)
+class UVAConfig:
+    """Everything the model needs. Shapes are derived from these numbers, never hard-coded."""
+
+    vae: VAEConfig = VAEConfig()
+    trunk: TrunkConfig = TrunkConfig()
+    video_head: DiffusionHeadConfig = DiffusionHeadConfig()
+    action_head: DiffusionHeadConfig = DiffusionHeadConfig(clip_denoised=True)
+    image_size: int = 96  # input frame size (square) before the resize to vae.resolution
+    n_history: int = 4  # history frames (conditioning)
+    n_future: int = 4  # future frames (targets); the token sequence is n_future * tokens_per_frame
+    actions_per_frame: int = 4
+    act_dim: int = 2
+    patch_size: int = 1
+    mask_ratio_min: float = 0.7
+    mask_ratio_std: float = 0.25
+    predict_action: bool = True  # stage 2 (False = stage-1 video-only model without action head)
+    predict_video: bool = True
+    action_agg_pool: int = 4  # action head: adaptive average pool of each frame's token grid
+    # Optional inputs (all off for PushT).
+    text_dim: int = 0  # 512 for CLIP ViT-B/32 text features; 0 disables language tokens
+    text_tokens: int = 64
+    label_drop_prob: float = 0.1
+    proprio_dim: int = 0  # proprioception input width (UMI: 16); 0 disables
+    proprio_steps: int = 0  # proprioception time steps given to the model
+    proprio_pred_dim: int = 0  # extra diffusion head predicting proprioception (UMI: 6); 0 disables
+    use_history_action: bool = False
+    n_history_actions: int = 16
+    history_action_mask_ratio: float = 0.5
+    # Training-mode selection.
+    modes: tuple[str, ...] = TASK_MODES
+    per_example_modes: bool = False
+    # Inference defaults.
+    video_num_iters: int = 1
+    cfg: float = 1.0
+    cfg_schedule: str = "linear"
+    action_cfg: float = 1.0
+    # Numerics.
+    compute_dtype: str = "float32"  # "bfloat16" for mixed precision (params stay float32)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "modes", tuple(canonical_mode(m) for m in self.modes))
+        self.validate()
+
+    # ---- derived shapes -------------------------------------------------------------------
+    @property
+    def grid(self) -> int:
+        """Tokens per side of a frame's latent grid."""
+        return self.vae.latent_size // self.patch_size
+
+    @property
+    def tokens_per_frame(self) -> int:
+        return self.grid * self.grid
+
+    @property
+    def seq_len(self) -> int:
+        return self.n_future * self.tokens_per_frame
+
+    @property
+    def token_dim(self) -> int:
+        return self.vae.z_channels * self.patch_size**2
+
+    @property
+    def n_actions(self) -> int:
+        return self.n_future * self.actions_per_frame
+
+    @property
+    def action_repeat(self) -> int:
+        """How many token slots each action covers (official ``buffer_size_action`` = 64)."""
+        return self.seq_len // self.n_actions
+
+    @property
+    def history_group(self) -> tuple[int, int]:
+        """(frames concatenated per slot, slot repeat) mapping history frames onto future slots."""
+        if self.n_history >= self.n_future:
+            return self.n_history // self.n_future, 1
+        return 1, self.n_future // self.n_history
+
+    @property
+    def concat_parts(self) -> int:
+        """Number of width-D streams concatenated channel-wise before ``proj_cond_x_layer``."""
+        k = 3  # future tokens, history tokens, action tokens
+        if self.use_history_action:
+            k += 1
+        if self.proprio_dim:
+            k += 1
+        return k
+
+    def validate(self) -> None:
+        def err(field: str, msg: str) -> None:
+            raise ValueError(f"UVAConfig.{field}: {msg}")
+
+        if self.vae.resolution % self.vae.stride:
+            err("vae.resolution", f"{self.vae.resolution} not divisible by stride {self.vae.stride}")
+        if self.vae.latent_size % self.patch_size:
+            err("patch_size", f"latent size {self.vae.latent_size} not divisible by {self.patch_size}")
+        if self.seq_len % self.n_actions:
+            err("actions_per_frame", f"seq_len {self.seq_len} not divisible by n_actions {self.n_actions}")
+        hg = max(self.n_history, self.n_future) % min(self.n_history, self.n_future)
+        if hg:
+            err("n_history", f"{self.n_history} history frames cannot be aligned to {self.n_future} future frames")
+        if self.grid % self.action_agg_pool:
+            err("action_agg_pool", f"token grid {self.grid} not divisible by pool {self.action_agg_pool}")
+        if self.trunk.width % self.trunk.num_heads:
+            err("trunk.num_heads", f"width {self.trunk.width} not divisible by {self.trunk.num_heads} heads")
+        if self.vae.ch % self.vae.norm_groups:
+            err("vae.norm_groups", f"ch {self.vae.ch} not divisible by {self.vae.norm_groups} groups")
+        if self.proprio_dim and (self.proprio_steps <= 0 or self.seq_len % self.proprio_steps):
+            err("proprio_steps", f"must divide seq_len {self.seq_len} (got {self.proprio_steps})")
+        if self.use_history_action and self.seq_len % self.n_history_actions:
+            err("n_history_actions", f"must divide seq_len {self.seq_len}")
+        if not self.modes:
+            err("modes", "at least one training mode is required")
+        if not self.predict_action:
+            bad = [m for m in self.modes if m in ("policy", "inverse_dynamics", "policy_planner")]
+            if bad:
+                err("modes", f"{bad} need an action head but predict_action=False")
+        if not self.predict_video:
+            bad = [m for m in self.modes if m in ("video", "forward_dynamics", "policy_planner")]
+            if bad:
+                err("modes", f"{bad} need a video head but predict_video=False")
+        if self.compute_dtype not in ("float32", "bfloat16", "float16"):
+            err("compute_dtype", f"unsupported {self.compute_dtype!r}")
+        if self.cfg_schedule not in ("linear", "constant"):
+            err("cfg_schedule", f"unsupported {self.cfg_schedule!r}")
+
+
+_SUB = {
+    "vae": VAEConfig,
+    "trunk": TrunkConfig,
+    "video_head": DiffusionHeadConfig,
+    "action_head": DiffusionHeadConfig,
+}
+
+
+def _build(cls: type, values: Mapping[str, Any], where: str) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(values) - set(fields)
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {sorted(unknown)}; known: {sorted(fields)}")
+    kwargs = {}
+    for name, value in values.items():
+        if cls is UVAConfig and name in _SUB:
+            kwargs[name] = _build(_SUB[name], value, f"{where}.{name}")
+        elif isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def uva_config_from_dict(d: Mapping[str, Any]) -> UVAConfig:
+    """Build a :class:`UVAConfig` from a (nested) plain mapping, e.g. ``ConfigDict.to_dict()``."""
+    return _build(UVAConfig, _plain(d), "model")
+
+
+def _plain(d: Any) -> Any:
+    if hasattr(d, "to_dict"):
+        d = d.to_dict()
+    if isinstance(d, Mapping):
+        return {k: _plain(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_plain(v) for v in d]
+    return d
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Inverse of :func:`uva_config_from_dict` (JSON-friendly)."""
+    return dataclasses.asdict(cfg)

@@ -1,0 +1,51 @@
+"""Action head aggregation (official ``act_model_type=conv_fc``).
+
+Z (B, T*S, D) -> per frame conv3x3 + ReLU + adaptive avg-pool (P x P) -> flatten -> MLP -> (B, T, D)
+-> Linear over time (T frames -> A actions) -> MLP -> (B, A, D): one condition per action, each
+denoised by its own row of a ``SimpleMLPAdaLN``.
+
+The flatten order here is (h, w, c) (NHWC); the official one is (c, h, w). ``fc_0``'s kernel rows
+are permuted by the checkpoint converter.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from uva_jax.models.layers import torch_default_bias_init, torch_default_kernel_init, torch_linear
+
+Array = jax.Array
+
+
+class ActionAggregator(nnx.Module):
+    def __init__(self, dim: int, grid: int, n_frames: int, n_actions: int, pool: int, *, rngs: nnx.Rngs):
+        self.grid = grid
+        self.pool = pool
+        self.n_frames = n_frames
+        self.conv_0 = nnx.Conv(
+            dim,
+            dim,
+            kernel_size=(3, 3),
+            padding="SAME",
+            kernel_init=torch_default_kernel_init,
+            bias_init=torch_default_bias_init(dim * 9),
+            rngs=rngs,
+        )
+        self.fc_0 = torch_linear(dim * pool * pool, dim, rngs=rngs)
+        self.fc_2 = torch_linear(dim, dim, rngs=rngs)
+        self.interpolate = torch_linear(n_frames, n_actions, rngs=rngs)
+        self.refine_0 = torch_linear(dim, dim, rngs=rngs)
+        self.refine_2 = torch_linear(dim, dim, rngs=rngs)
+
+    def __call__(self, z: Array) -> Array:
+        b, n, d = z.shape
+        t, g, p = self.n_frames, self.grid, self.pool
+        x = z.reshape(b * t, g, g, d)  # rows = first spatial index (official "b (w h) c -> b w h c")
+        x = jax.nn.relu(self.conv_0(x))
+        x = x.reshape(b * t, p, g // p, p, g // p, d).mean(axis=(2, 4))  # adaptive avg pool -> (p, p)
+        x = self.fc_2(jax.nn.relu(self.fc_0(x.reshape(b * t, p * p * d))))
+        x = x.reshape(b, t, d)
+        x = jnp.swapaxes(self.interpolate(jnp.swapaxes(x, 1, 2)), 1, 2)  # (B, A, D)
+        return self.refine_2(jax.nn.relu(self.refine_0(x)))

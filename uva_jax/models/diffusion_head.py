@@ -1,0 +1,84 @@
+"""MAR's per-token denoiser: ``SimpleMLPAdaLN`` (residual MLP blocks with adaLN modulation)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from uva_jax.models.layers import normal_002, xavier_linear, zero_linear, zeros
+
+Array = jax.Array
+
+
+def timestep_embedding(t: Array, dim: int, max_period: float = 10000.0) -> Array:
+    """Sinusoidal embedding: [cos(t f), sin(t f)], f_i = exp(-ln(max_period) i / (dim/2))."""
+    half = dim // 2
+    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    args = t.astype(jnp.float32)[..., None] * freqs
+    emb = jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
+    if dim % 2:
+        emb = jnp.concatenate([emb, jnp.zeros_like(emb[..., :1])], axis=-1)
+    return emb
+
+
+class TimestepEmbedder(nnx.Module):
+    def __init__(self, hidden: int, freq_dim: int = 256, *, rngs: nnx.Rngs):
+        self.freq_dim = freq_dim
+        self.mlp_0 = nnx.Linear(freq_dim, hidden, kernel_init=normal_002, bias_init=zeros, rngs=rngs)
+        self.mlp_2 = nnx.Linear(hidden, hidden, kernel_init=normal_002, bias_init=zeros, rngs=rngs)
+
+    def __call__(self, t: Array) -> Array:
+        return self.mlp_2(jax.nn.silu(self.mlp_0(timestep_embedding(t, self.freq_dim))))
+
+
+def modulate(x: Array, shift: Array, scale: Array) -> Array:
+    return x * (1 + scale) + shift
+
+
+class ResBlock(nnx.Module):
+    def __init__(self, c: int, *, rngs: nnx.Rngs):
+        self.in_ln = nnx.LayerNorm(c, epsilon=1e-6, use_fast_variance=False, rngs=rngs)
+        self.mlp_0 = xavier_linear(c, c, rngs=rngs)
+        self.mlp_2 = xavier_linear(c, c, rngs=rngs)
+        self.adaLN_modulation = zero_linear(c, 3 * c, rngs=rngs)
+
+    def __call__(self, x: Array, y: Array) -> Array:
+        shift, scale, gate = jnp.split(self.adaLN_modulation(jax.nn.silu(y)), 3, axis=-1)
+        h = modulate(self.in_ln(x), shift, scale)
+        h = self.mlp_2(jax.nn.silu(self.mlp_0(h)))
+        return x + gate * h
+
+
+class FinalLayer(nnx.Module):
+    def __init__(self, c: int, out: int, *, rngs: nnx.Rngs):
+        self.norm_final = nnx.LayerNorm(
+            c, epsilon=1e-6, use_bias=False, use_scale=False, use_fast_variance=False, rngs=rngs
+        )
+        self.linear = zero_linear(c, out, rngs=rngs)
+        self.adaLN_modulation = zero_linear(c, 2 * c, rngs=rngs)
+
+    def __call__(self, x: Array, y: Array) -> Array:
+        shift, scale = jnp.split(self.adaLN_modulation(jax.nn.silu(y)), 2, axis=-1)
+        return self.linear(modulate(self.norm_final(x), shift, scale))
+
+
+class SimpleMLPAdaLN(nnx.Module):
+    """eps/variance predictor for one token: (x_t (N, C), t (N,), z (N, Dz)) -> (N, 2C)."""
+
+    def __init__(self, in_channels: int, width: int, z_channels: int, depth: int, *, rngs: nnx.Rngs):
+        self.in_channels = in_channels
+        self.time_embed = TimestepEmbedder(width, rngs=rngs)
+        self.cond_embed = xavier_linear(z_channels, width, rngs=rngs)
+        self.input_proj = xavier_linear(in_channels, width, rngs=rngs)
+        self.res_blocks = nnx.List([ResBlock(width, rngs=rngs) for _ in range(depth)])
+        self.final_layer = FinalLayer(width, 2 * in_channels, rngs=rngs)
+
+    def __call__(self, x: Array, t: Array, c: Array) -> Array:
+        x = self.input_proj(x.astype(c.dtype))
+        y = self.time_embed(t).astype(c.dtype) + self.cond_embed(c)
+        for block in self.res_blocks:
+            x = block(x, y)
+        return self.final_layer(x, y)

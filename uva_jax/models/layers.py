@@ -1,0 +1,134 @@
+"""Shared building blocks: initializers, dropout with explicit keys, timm-style ViT block.
+
+Randomness never lives in module state: every stochastic call takes a ``key`` (``None`` means
+deterministic / eval). That keeps modules plain pytrees of ``nnx.Param`` (tree-mode safe).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+Array = jax.Array
+
+xavier_uniform = jax.nn.initializers.xavier_uniform()
+zeros = jax.nn.initializers.zeros
+normal_002 = jax.nn.initializers.normal(stddev=0.02)
+
+
+def torch_default_kernel_init(key: Array, shape: tuple[int, ...], dtype=jnp.float32) -> Array:
+    """PyTorch's default Linear/Conv weight init: kaiming_uniform(a=sqrt(5)) = U(+-1/sqrt(fan_in))."""
+    fan_in = math.prod(shape[:-1])
+    bound = 1.0 / math.sqrt(fan_in)
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+
+def torch_default_bias_init(fan_in: int):
+    bound = 1.0 / math.sqrt(fan_in)
+
+    def init(key: Array, shape: tuple[int, ...], dtype=jnp.float32) -> Array:
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+def torch_linear(din: int, dout: int, *, rngs: nnx.Rngs) -> nnx.Linear:
+    """A Linear initialised like ``torch.nn.Linear`` defaults (used where the official code keeps them)."""
+    return nnx.Linear(
+        din, dout, kernel_init=torch_default_kernel_init, bias_init=torch_default_bias_init(din), rngs=rngs
+    )
+
+
+def xavier_linear(din: int, dout: int, *, rngs: nnx.Rngs) -> nnx.Linear:
+    return nnx.Linear(din, dout, kernel_init=xavier_uniform, bias_init=zeros, rngs=rngs)
+
+
+def zero_linear(din: int, dout: int, *, rngs: nnx.Rngs) -> nnx.Linear:
+    return nnx.Linear(din, dout, kernel_init=zeros, bias_init=zeros, rngs=rngs)
+
+
+def dropout(x: Array, rate: float, key: Array | None) -> Array:
+    """Inverted dropout; identity when ``key`` is None or ``rate`` is 0."""
+    if key is None or rate <= 0.0:
+        return x
+    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), jnp.zeros_like(x))
+
+
+def split_or_none(key: Array | None, n: int) -> list[Array | None]:
+    if key is None:
+        return [None] * n
+    return list(jax.random.split(key, n))
+
+
+def gelu_exact(x: Array) -> Array:
+    return jax.nn.gelu(x, approximate=False)
+
+
+class Attention(nnx.Module):
+    """Multi-head self-attention with a fused qkv projection ([q; k; v] on the output axis)."""
+
+    def __init__(self, dim: int, num_heads: int, attn_drop: float, proj_drop: float, *, rngs: nnx.Rngs):
+        self.num_heads = num_heads
+        self.attn_drop = attn_drop
+        self.proj_drop = proj_drop
+        self.qkv = xavier_linear(dim, 3 * dim, rngs=rngs)
+        self.proj = xavier_linear(dim, dim, rngs=rngs)
+
+    def __call__(self, x: Array, key: Array | None = None) -> Array:
+        b, n, d = x.shape
+        h = self.num_heads
+        qkv = self.qkv(x).reshape(b, n, 3, h, d // h)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        k_attn, k_proj = split_or_none(key, 2)
+        if k_attn is not None and self.attn_drop > 0.0:
+            # Training: dropout on the attention probabilities (timm semantics).
+            logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(d // h)
+            probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+            probs = dropout(probs, self.attn_drop, k_attn)
+            out = jnp.einsum("bhqk,bkhd->bqhd", probs, v)
+        else:
+            # Eval: no attention dropout (the official timm 0.9.7 applies it at eval; we do not).
+            out = jax.nn.dot_product_attention(q, k, v)
+        out = self.proj(out.reshape(b, n, d))
+        return dropout(out, self.proj_drop, k_proj)
+
+
+class Mlp(nnx.Module):
+    def __init__(self, dim: int, hidden: int, drop: float, *, rngs: nnx.Rngs):
+        self.drop = drop
+        self.fc1 = xavier_linear(dim, hidden, rngs=rngs)
+        self.fc2 = xavier_linear(hidden, dim, rngs=rngs)
+
+    def __call__(self, x: Array, key: Array | None = None) -> Array:
+        k1, k2 = split_or_none(key, 2)
+        x = dropout(gelu_exact(self.fc1(x)), self.drop, k1)
+        return dropout(self.fc2(x), self.drop, k2)
+
+
+class Block(nnx.Module):
+    """Pre-norm ViT block (timm ``Block`` with qkv_bias, exact GELU, no LayerScale/drop-path)."""
+
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        mlp_ratio: float,
+        *,
+        eps: float,
+        attn_drop: float,
+        proj_drop: float,
+        rngs: nnx.Rngs,
+    ):
+        self.norm1 = nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, rngs=rngs)
+        self.attn = Attention(dim, num_heads, attn_drop, proj_drop, rngs=rngs)
+        self.norm2 = nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, rngs=rngs)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio), proj_drop, rngs=rngs)
+
+    def __call__(self, x: Array, key: Array | None = None) -> Array:
+        k1, k2 = split_or_none(key, 2)
+        x = x + self.attn(self.norm1(x), k1)
+        return x + self.mlp(self.norm2(x), k2)
