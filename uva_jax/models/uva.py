@@ -297,16 +297,20 @@ class UVA:
         )  # fmt: skip
         return inp, video_w, action_w
 
-    def features(self, params: Params, batch: Mapping[str, Array], key: Array, *, mode: str) -> Array:
+    def features(
+        self, params: Params, batch: Mapping[str, Array], key: Array, *, mode: str, mask: Array | None = None
+    ) -> Array:
         """The joint video-action latent Z (B, Tf*S, D) that ``compute_loss`` feeds the heads in
-        ``mode`` (eval: no dropout); the tube mask and posterior samples are drawn from ``key``."""
+        ``mode`` (eval: no dropout). ``mask`` (B, S) bool (True = masked) fixes the tube mask;
+        otherwise it and the posterior samples are drawn from ``key``."""
         cfg = self.config
         k_hist, k_fut, k_mask = jax.random.split(key, 3)
         history = self._tokens(params, batch, "history", k_hist)
         future = self._tokens(params, batch, "future", k_fut)
-        mask = masking.random_tube_mask(
-            k_mask, future.shape[0], cfg.tokens_per_frame, cfg.mask_ratio_min, cfg.mask_ratio_std
-        )
+        if mask is None:
+            mask = masking.random_tube_mask(
+                k_mask, future.shape[0], cfg.tokens_per_frame, cfg.mask_ratio_min, cfg.mask_ratio_std
+            )
         inp, _, _ = self._mode_inputs(batch, history, future, mask, batch.get("has_actions"), None,
                                       mode_spec(mode), None)  # fmt: skip
         return self._net(params).trunk(inp)

@@ -1,0 +1,144 @@
+"""Parameter counts equal the official model's; every preset builds with the right shapes."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import pytest
+
+from uva_jax.cli import info
+from uva_jax.config import UVAConfig, canonical_mode
+from uva_jax.configs_io import apply_override, load_config, model_config
+from uva_jax.models.uva import UVA
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# Official PushT stage-2 policy (state-dict shapes of ShuangLI59/unified_video_action, in M).
+OFFICIAL_M = {
+    "trunk.encoder_blocks": 85.05,
+    "trunk.decoder_blocks": 85.05,
+    "video_head": 35.75,
+    "action_head": 52.23,
+    "action_head.aggregation": 16.52,
+    "trunk.projections_pos_embeds": 2.99,
+    "trainable": 261.08,
+    "vae.encoder": 28.27,
+    "vae.decoder": 38.19,
+    "vae": 66.46,
+}
+# Exact integers derived from the official tensor shapes (12 x 7,087,872 per block stack, ...).
+OFFICIAL_EXACT = {
+    "trunk.encoder_blocks": 85_054_464,
+    "trunk.decoder_blocks": 85_054_464,
+    "video_head": 35_749_920,
+    "action_head.aggregation": 16_518_992,
+    "action_head": 52_225_876,
+    "trunk.projections_pos_embeds": 2_994_432,
+    "trainable": 261_079_156,
+}
+
+
+def test_uva_info_paper_counts_match_official(capsys):
+    assert info.main(["--config", str(ROOT / "configs/uva_pusht.py:paper"), "--json"]) == 0
+    counts = json.loads(capsys.readouterr().out)["params"]
+    for k, m in OFFICIAL_M.items():
+        assert round(counts[k] / 1e6, 2) == m, k
+    for k, n in OFFICIAL_EXACT.items():
+        assert counts[k] == n, k
+
+
+def test_uva_info_console_script_prints_table():
+    exe = shutil.which("uva-info", path=os.path.dirname(sys.executable))
+    if exe is None:
+        pytest.skip("uva-info console script not installed in this environment")
+    out = subprocess.run(
+        [exe, "--config", "configs/uva_pusht.py:paper"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout
+    for label, value in [("encoder blocks", "85.05"), ("trainable", "261.08"), ("VAE total (frozen)", "66.46")]:
+        line = next(ln for ln in out.splitlines() if ln.startswith(label))
+        assert line.split()[-1] == value
+
+
+def _abstract(spec: str):
+    cfg = model_config(load_config(str(ROOT / spec)))
+    return cfg, UVA(cfg).abstract_params()
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "configs/uva_pusht.py:small",
+        "configs/uva_pusht.py:tiny",
+        "configs/uva_pusht.py:pusht_m",
+        "configs/uva_libero10.py:tiny",
+        "configs/uva_toolhang.py:tiny",
+        "configs/uva_umi.py:tiny",
+    ],
+)
+def test_presets_build(spec):
+    cfg, params = _abstract(spec)
+    assert isinstance(cfg, UVAConfig)
+    assert params["trunk"]["spatial_pos_embed"].shape == (1, cfg.tokens_per_frame, cfg.trunk.width)
+
+
+def test_libero10_shapes():
+    cfg, p = _abstract("configs/uva_libero10.py:paper")
+    t = p["trunk"]
+    assert cfg.image_size == 128 and cfg.seq_len == 1024
+    assert t["action_proj_cond"]["kernel"].shape == (10, 768)
+    assert t["text_proj_cond"]["kernel"].shape == (512, 768)
+    assert t["text_pos_embed"].shape == (1, 64, 768) and t["decoder_text_pos_embed"].shape == (1, 64, 768)
+    assert t["fake_latent"].shape == (1, 768)
+    assert p["action_head"]["net"]["input_proj"]["kernel"].shape == (10, 1024)
+    assert p["action_head"]["net"]["final_layer"]["linear"]["kernel"].shape == (1024, 20)
+
+
+def test_umi_and_toolhang_shapes():
+    cfg, p = _abstract("configs/uva_umi.py:paper")
+    assert cfg.modes == ("policy", "policy_planner")
+    assert p["trunk"]["proj_cond_x_layer"]["kernel"].shape == (4 * 768, 768)
+    assert p["trunk"]["proprioception_proj_cond"]["kernel"].shape == (16, 768)
+    assert p["proprio_head"]["net"]["input_proj"]["kernel"].shape == (6, 1024)
+    assert cfg.seq_len // cfg.proprio_steps == 256  # official buffer with different_history_freq
+    cfg, p = _abstract("configs/uva_toolhang.py:paper")
+    assert cfg.image_size == 240 and p["trunk"]["action_proj_cond"]["kernel"].shape == (10, 768)
+
+
+def test_overrides_and_errors():
+    cfg = load_config(str(ROOT / "configs/uva_pusht.py:tiny"))
+    apply_override(cfg, "--config.model.trunk.width=64")
+    apply_override(cfg, "model.modes=('policy','inverse_model')")
+    apply_override(cfg, "model.predict_video=false")
+    m = model_config(cfg)
+    assert m.trunk.width == 64 and m.modes == ("policy", "inverse_dynamics") and not m.predict_video
+    with pytest.raises(KeyError, match="widht"):
+        apply_override(cfg, "model.trunk.widht=3")
+    apply_override(cfg, "model.trunk.num_heads=5")
+    with pytest.raises(ValueError, match="trunk.num_heads"):
+        model_config(cfg)
+    with pytest.raises(ValueError, match="unknown task mode"):
+        canonical_mode("teleport")
+    with pytest.raises(FileNotFoundError, match="nope.py"):
+        load_config("configs/nope.py:tiny")
+
+
+def test_video_only_model_rejects_action_modes():
+    cfg = load_config(str(ROOT / "configs/uva_pusht.py:tiny"))
+    apply_override(cfg, "model.predict_action=false")
+    with pytest.raises(ValueError, match="predict_action"):
+        model_config(cfg)
+    apply_override(cfg, "model.modes=('video',)")
+    params = UVA(model_config(cfg)).abstract_params()
+    assert "action_head" not in params
+
+
+def test_config_is_frozen_and_shapes_are_derived():
+    cfg = model_config(load_config(str(ROOT / "configs/uva_pusht.py:paper")))
+    with pytest.raises(AttributeError):
+        cfg.act_dim = 3  # type: ignore[misc]
+    assert (cfg.grid, cfg.tokens_per_frame, cfg.n_actions, cfg.action_repeat) == (16, 256, 16, 64)
+    assert jax.tree_util.tree_leaves(UVA(cfg).abstract_params())

@@ -1,0 +1,100 @@
+"""Iterative generation, determinism, jit equivalence, CFG and the public sampling calls."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import make_batch, perturb_heads, tiny_model_config
+
+from uva_jax.models import masking
+from uva_jax.models.uva import UVA
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = tiny_model_config()
+    model = UVA(cfg)
+    params = model.init(jax.random.key(0))
+    batch = make_batch(cfg, jax.random.key(1), batch=2)
+    return model, params, batch
+
+
+@pytest.mark.parametrize("num_iters", [1, 3, 16])
+def test_generation_reveals_every_token_once_same_positions_in_all_frames(setup, num_iters):
+    model, params, batch = setup
+    cfg = model.config
+    fn = jax.jit(functools.partial(model.generate_video, num_iters=num_iters, num_steps=4, return_trace=True))
+    out = fn(params, batch, jax.random.key(3))
+    writes, at = np.asarray(out["writes"]), np.asarray(out["revealed_at"])
+    assert writes.shape == (2, cfg.tokens_per_frame, cfg.n_future)
+    assert np.all(writes == 1)  # every token exactly once
+    assert np.all(at == at[..., :1])  # same positions revealed in every frame
+    counts = masking.unmask_schedule(cfg.tokens_per_frame, num_iters)
+    for b in range(2):
+        per_iter = np.bincount(at[b, :, 0], minlength=num_iters)
+        np.testing.assert_array_equal(per_iter, counts[:-1] - counts[1:])
+        assert np.all(np.cumsum(per_iter) == cfg.tokens_per_frame - counts[1:])  # monotone reveal
+    assert out["latents"].shape == (2, cfg.n_future, cfg.grid, cfg.grid, cfg.token_dim)
+    f = out["frames"]
+    assert f.shape == (2, cfg.n_future, cfg.vae.resolution, cfg.vae.resolution, 3)
+    assert float(f.min()) >= 0.0 and float(f.max()) <= 1.0
+
+
+def test_same_key_same_outputs_and_jit_matches_eager(setup):
+    model, params, batch = setup
+    fn = functools.partial(model.sample_actions, num_steps=8)
+    a_jit = jax.jit(fn)(params, batch, jax.random.key(4))
+    a_jit2 = jax.jit(fn)(params, batch, jax.random.key(4))
+    a_eager = fn(params, batch, jax.random.key(4))
+    np.testing.assert_array_equal(a_jit, a_jit2)
+    np.testing.assert_allclose(a_jit, a_eager, atol=1e-5)
+    assert not np.allclose(a_jit, jax.jit(fn)(params, batch, jax.random.key(5)))
+    assert a_jit.shape == (2, model.config.n_actions, model.config.act_dim)
+    assert float(jnp.abs(a_jit).max()) <= 1.0  # x0 clipping for actions
+
+    loss_j, _ = jax.jit(functools.partial(model.compute_loss, mode="policy_planner"))(params, batch, jax.random.key(6))
+    loss_e, _ = model.compute_loss(params, batch, jax.random.key(6), mode="policy_planner")
+    np.testing.assert_allclose(loss_j, loss_e, rtol=1e-5)
+
+
+def test_policy_ignores_future_and_forward_dynamics_uses_actions(setup):
+    model, params, batch = setup
+    other = make_batch(model.config, jax.random.key(9), batch=2)
+    fn = jax.jit(functools.partial(model.sample_actions, num_steps=4))
+    np.testing.assert_array_equal(
+        fn(params, batch, jax.random.key(1)), fn(params, dict(batch, future_frames=other["future_frames"]), jax.random.key(1))
+    )
+    p = perturb_heads(params, jax.random.key(0))  # at init the head ignores its condition
+    gen = jax.jit(lambda p, o, k, a: model.generate_video(p, o, k, num_iters=2, num_steps=4, actions=a, decode=False))
+    v1 = gen(p, batch, jax.random.key(2), batch["actions"])["latents"]
+    v2 = gen(p, batch, jax.random.key(2), other["actions"])["latents"]
+    assert float(jnp.abs(v1 - v2).max()) > 1e-6
+
+
+def test_plan_and_inverse_dynamics_outputs(setup):
+    model, params, batch = setup
+    cfg = model.config
+    out = jax.jit(functools.partial(model.plan, num_iters=2, num_steps=4))(params, batch, jax.random.key(0))
+    assert out["actions"].shape == (2, cfg.n_actions, cfg.act_dim)
+    assert out["frames"].shape[:2] == (2, cfg.n_future)
+    inv = jax.jit(functools.partial(model.infer_actions_from_video, num_steps=4))
+    a = inv(params, batch["future_frames"], jax.random.key(0))
+    assert a.shape == (2, cfg.n_actions, cfg.act_dim)
+
+
+def test_classifier_free_guidance_with_text():
+    cfg = tiny_model_config(text_dim=8, text_tokens=4)
+    model = UVA(cfg)
+    params = perturb_heads(model.init(jax.random.key(0)), jax.random.key(1))
+    batch = make_batch(cfg, jax.random.key(1), batch=2)
+    gen = jax.jit(lambda p, o, k, s: model.generate_video(p, o, k, num_iters=2, num_steps=4, cfg_scale=s, decode=False),
+                  static_argnums=3)  # fmt: skip
+    z1 = gen(params, batch, jax.random.key(2), 1.0)["latents"]
+    z3 = gen(params, batch, jax.random.key(2), 3.0)["latents"]
+    assert np.all(np.isfinite(z3)) and float(jnp.abs(z1 - z3).max()) > 1e-6
+    untext = UVA(tiny_model_config())
+    with pytest.raises(ValueError, match="text"):
+        untext.generate_video(untext.init(jax.random.key(0)), make_batch(untext.config, jax.random.key(0)),
+                              jax.random.key(0), cfg_scale=2.0)  # fmt: skip
