@@ -39,9 +39,9 @@ def _np_posterior(base, t, x0, xt):
     acp = np.append(1.0, ac[:-1])
     var = base * (1 - acp) / (1 - ac)
     logvar = np.log(np.append(var[1], var[1:]))
-    mean = (base[t] * np.sqrt(acp[t]) / (1 - ac[t]))[:, None] * x0 + (
-        (1 - acp[t]) * np.sqrt(a[t]) / (1 - ac[t])
-    )[:, None] * xt
+    mean = (base[t] * np.sqrt(acp[t]) / (1 - ac[t]))[:, None] * x0 + ((1 - acp[t]) * np.sqrt(a[t]) / (1 - ac[t]))[
+        :, None
+    ] * xt
     return mean, var[t], logvar[t]
 
 
@@ -60,8 +60,9 @@ def test_q_sample_posterior_and_vlb_match_numpy():
     np.testing.assert_allclose(xt, xt_ref, rtol=1e-5, atol=1e-5)
 
     mean_ref, var_ref, logvar_ref = _np_posterior(base, t, x0, xt_ref)
-    mean, var, logvar = gd.q_posterior_mean_variance(d, *(jnp.asarray(a, jnp.float32) for a in (x0, xt_ref)),
-                                                     jnp.asarray(t))  # fmt: skip
+    mean, var, logvar = gd.q_posterior_mean_variance(
+        d, *(jnp.asarray(a, jnp.float32) for a in (x0, xt_ref)), jnp.asarray(t)
+    )
     np.testing.assert_allclose(mean, mean_ref, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(var[:, 0], var_ref, rtol=1e-5, atol=1e-10)
     np.testing.assert_allclose(logvar[:, 0], logvar_ref, rtol=1e-5, atol=1e-5)
@@ -73,14 +74,19 @@ def test_q_sample_posterior_and_vlb_match_numpy():
     p_mean, _, _ = _np_posterior(base, t, x0_pred, xt_ref)
     frac = (v + 1) / 2
     p_logvar = frac * np.log(base[t])[:, None] + (1 - frac) * logvar_ref[:, None]
-    kl = 0.5 * (-1 + p_logvar - logvar_ref[:, None] + np.exp(logvar_ref[:, None] - p_logvar)
-                + (mean_ref - p_mean) ** 2 * np.exp(-p_logvar))  # fmt: skip
+    kl = 0.5 * (
+        -1
+        + p_logvar
+        - logvar_ref[:, None]
+        + np.exp(logvar_ref[:, None] - p_logvar)
+        + (mean_ref - p_mean) ** 2 * np.exp(-p_logvar)
+    )
     kl = kl.mean(-1) / np.log(2)
     cdf = lambda z: 0.5 * (1 + np.tanh(np.sqrt(2 / np.pi) * (z + 0.044715 * z**3)))  # noqa: E731
     inv = np.exp(-0.5 * p_logvar)
     cp, cm = cdf(inv * (x0 - p_mean + 1 / 255)), cdf(inv * (x0 - p_mean - 1 / 255))
-    logp = np.where(x0 < -0.999, np.log(np.maximum(cp, 1e-12)),
-                    np.where(x0 > 0.999, np.log(np.maximum(1 - cm, 1e-12)), np.log(np.maximum(cp - cm, 1e-12))))  # fmt: skip
+    log = lambda a: np.log(np.maximum(a, 1e-12))  # noqa: E731
+    logp = np.where(x0 < -0.999, log(cp), np.where(x0 > 0.999, log(1 - cm), log(cp - cm)))
     nll = -logp.mean(-1) / np.log(2)
     vb_ref = np.where(t == 0, nll, kl)
     out = jnp.asarray(np.concatenate([eps, v], -1), jnp.float32)

@@ -41,7 +41,8 @@ def test_mask_from_orders_masks_the_first_positions_of_each_order():
 def test_unmask_schedule_matches_official_formula():
     assert masking.unmask_schedule(256, 1).tolist() == [256, 0]
     c = masking.unmask_schedule(256, 8)
-    expect = [256] + [max(1, min(256 - 1, math.floor(256 * math.cos(math.pi / 2 * (k + 1) / 8)))) for k in range(7)] + [0]
+    official = [math.floor(256 * math.cos(math.pi / 2 * (k + 1) / 8)) for k in range(7)]
+    expect = [256] + [max(1, min(255, ml)) for ml in official] + [0]
     assert c.tolist() == expect
     assert np.all(np.diff(c) < 0)  # every iteration reveals at least one position
     assert masking.unmask_schedule(4, 4).tolist() == [4, 3, 2, 1, 0]

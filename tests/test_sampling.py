@@ -63,9 +63,8 @@ def test_policy_ignores_future_and_forward_dynamics_uses_actions(setup):
     model, params, batch = setup
     other = make_batch(model.config, jax.random.key(9), batch=2)
     fn = jax.jit(functools.partial(model.sample_actions, num_steps=4))
-    np.testing.assert_array_equal(
-        fn(params, batch, jax.random.key(1)), fn(params, dict(batch, future_frames=other["future_frames"]), jax.random.key(1))
-    )
+    moved = dict(batch, future_frames=other["future_frames"])
+    np.testing.assert_array_equal(fn(params, batch, jax.random.key(1)), fn(params, moved, jax.random.key(1)))
     p = perturb_heads(params, jax.random.key(0))  # at init the head ignores its condition
     gen = jax.jit(lambda p, o, k, a: model.generate_video(p, o, k, num_iters=2, num_steps=4, actions=a, decode=False))
     v1 = gen(p, batch, jax.random.key(2), batch["actions"])["latents"]
@@ -89,12 +88,18 @@ def test_classifier_free_guidance_with_text():
     model = UVA(cfg)
     params = perturb_heads(model.init(jax.random.key(0)), jax.random.key(1))
     batch = make_batch(cfg, jax.random.key(1), batch=2)
-    gen = jax.jit(lambda p, o, k, s: model.generate_video(p, o, k, num_iters=2, num_steps=4, cfg_scale=s, decode=False),
-                  static_argnums=3)  # fmt: skip
+    gen = jax.jit(
+        lambda p, o, k, s: model.generate_video(p, o, k, num_iters=2, num_steps=4, cfg_scale=s, decode=False),
+        static_argnums=3,
+    )
     z1 = gen(params, batch, jax.random.key(2), 1.0)["latents"]
     z3 = gen(params, batch, jax.random.key(2), 3.0)["latents"]
     assert np.all(np.isfinite(z3)) and float(jnp.abs(z1 - z3).max()) > 1e-6
     untext = UVA(tiny_model_config())
     with pytest.raises(ValueError, match="text"):
-        untext.generate_video(untext.init(jax.random.key(0)), make_batch(untext.config, jax.random.key(0)),
-                              jax.random.key(0), cfg_scale=2.0)  # fmt: skip
+        untext.generate_video(
+            untext.init(jax.random.key(0)),
+            make_batch(untext.config, jax.random.key(0)),
+            jax.random.key(0),
+            cfg_scale=2.0,
+        )

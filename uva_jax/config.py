@@ -37,8 +37,7 @@ def canonical_mode(name: str) -> str:
     name = OFFICIAL_MODE_NAMES.get(name, name)
     if name not in TASK_MODES:
         raise ValueError(
-            f"unknown task mode {name!r}; expected one of {TASK_MODES} "
-            f"(or official names {tuple(OFFICIAL_MODE_NAMES)})"
+            f"unknown task mode {name!r}; expected one of {TASK_MODES} (or official names {tuple(OFFICIAL_MODE_NAMES)})"
         )
     return name
 

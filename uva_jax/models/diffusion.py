@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -83,9 +84,7 @@ def schedule_arrays(betas: np.ndarray) -> dict[str, np.ndarray]:
     ac = np.cumprod(alphas)
     ac_prev = np.append(1.0, ac[:-1])
     post_var = betas * (1.0 - ac_prev) / (1.0 - ac)
-    post_logvar = (
-        np.log(np.append(post_var[1], post_var[1:])) if len(post_var) > 1 else np.array([np.log(betas[0])])
-    )
+    post_logvar = np.log(np.append(post_var[1], post_var[1:])) if len(post_var) > 1 else np.array([np.log(betas[0])])
     return {
         "betas": betas,
         "log_betas": np.log(betas),
@@ -167,9 +166,7 @@ def learned_range_log_variance(d: Diffusion, v: Array, t: Array) -> Array:
     return frac * max_log + (1.0 - frac) * min_log
 
 
-def p_mean_variance(
-    d: Diffusion, out: Array, xt: Array, t: Array, clip_denoised: bool
-) -> dict[str, Array]:
+def p_mean_variance(d: Diffusion, out: Array, xt: Array, t: Array, clip_denoised: bool) -> dict[str, Array]:
     """Model output (N, 2C) -> mean, log-variance and x0 prediction of p(x_{t-1} | x_t)."""
     c = xt.shape[-1]
     eps, v = out[..., :c], out[..., c:]
@@ -267,4 +264,3 @@ def cfg_model_fn(model_fn_cond: ModelFn, model_fn_uncond: ModelFn, scale: float 
         return jnp.concatenate([eps, oc[..., c:]], axis=-1)
 
     return fn
-

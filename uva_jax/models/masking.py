@@ -37,7 +37,9 @@ def mask_from_orders(orders: Array, num_masked: Array | int) -> Array:
     return rank < num
 
 
-def random_tube_mask(key: Array, batch: int, seq: int, min_ratio: float, std: float = 0.25, per_example: bool = False) -> Array:
+def random_tube_mask(
+    key: Array, batch: int, seq: int, min_ratio: float, std: float = 0.25, per_example: bool = False
+) -> Array:
     """Training mask: one ratio per batch (official) or per example; ``ceil(S * ratio)`` masked."""
     k_ratio, k_order = jax.random.split(key)
     ratio = sample_mask_ratio(k_ratio, min_ratio, std, (batch,) if per_example else ())

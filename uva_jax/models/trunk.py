@@ -110,7 +110,7 @@ class Trunk(nnx.Module):
 
     def _run_blocks(self, blocks: nnx.List, x: Array, key: Array | None) -> Array:
         keys = split_or_none(key, len(blocks))
-        for blk, k in zip(blocks, keys):
+        for blk, k in zip(blocks, keys, strict=True):
             if self.cfg.trunk.remat:
                 x = nnx.remat(lambda b, h, kk: b(h, kk))(blk, x, k)
             else:

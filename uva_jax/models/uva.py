@@ -89,6 +89,7 @@ class UVA:
         vh, ah = config.video_head, config.action_head
         self.video_train_diffusion = gd.make_diffusion(vh.train_steps, "", vh.noise_schedule)
         self.action_train_diffusion = gd.make_diffusion(ah.train_steps, "", ah.noise_schedule)
+        self._sample_cache: dict[tuple[str, str], gd.Diffusion] = {}
 
     # ---- parameters ---------------------------------------------------------------------------
     def init(self, key: Array) -> Params:
@@ -105,10 +106,12 @@ class UVA:
             params = {k: (v if k == "vae" else _floating_cast(v, dt)) for k, v in params.items()}
         return nnx.merge(self.graphdef, params)
 
-    @functools.lru_cache(maxsize=16)
     def sample_diffusion(self, head: str, steps: str) -> gd.Diffusion:
-        hc = self.config.video_head if head == "video" else self.config.action_head
-        return gd.make_diffusion(hc.train_steps, str(steps), hc.noise_schedule)
+        """The respaced sampling process of ``head`` ("video" | "action"), cached per step spec."""
+        if (head, steps) not in self._sample_cache:
+            hc = self.config.video_head if head == "video" else self.config.action_head
+            self._sample_cache[(head, steps)] = gd.make_diffusion(hc.train_steps, str(steps), hc.noise_schedule)
+        return self._sample_cache[(head, steps)]
 
     # ---- latents ------------------------------------------------------------------------------
     def encode_frames(self, params: Params, frames: Array) -> Array:
@@ -213,10 +216,16 @@ class UVA:
         if cfg.text_dim and train:
             text_drop = jax.random.uniform(k_text, (b,)) < cfg.label_drop_prob
         common = dict(
-            params=params, batch=batch, history=history, future=future, mask=mask,
-            has_actions=has_actions, text_drop=text_drop,
-            drop_key=k_drop if train else None, loss_key=k_loss,
-        )  # fmt: skip
+            params=params,
+            batch=batch,
+            history=history,
+            future=future,
+            mask=mask,
+            has_actions=has_actions,
+            text_drop=text_drop,
+            drop_key=k_drop if train else None,
+            loss_key=k_loss,
+        )
 
         if mode is not None:
             spec = mode_spec(mode)
@@ -291,10 +300,15 @@ class UVA:
                 "(mark action-free examples with has_actions=False)"
             )
         inp = self._trunk_inputs(
-            batch, future, history,
-            future_keep=future_keep, history_real=history_real,
-            actions=actions, actions_real=actions_real, text_drop=text_drop,
-        )  # fmt: skip
+            batch,
+            future,
+            history,
+            future_keep=future_keep,
+            history_real=history_real,
+            actions=actions,
+            actions_real=actions_real,
+            text_drop=text_drop,
+        )
         return inp, video_w, action_w
 
     def features(
@@ -311,8 +325,9 @@ class UVA:
             mask = masking.random_tube_mask(
                 k_mask, future.shape[0], cfg.tokens_per_frame, cfg.mask_ratio_min, cfg.mask_ratio_std
             )
-        inp, _, _ = self._mode_inputs(batch, history, future, mask, batch.get("has_actions"), None,
-                                      mode_spec(mode), None)  # fmt: skip
+        inp, _, _ = self._mode_inputs(
+            batch, history, future, mask, batch.get("has_actions"), None, mode_spec(mode), None
+        )
         return self._net(params).trunk(inp)
 
     def _loss_core(
@@ -347,7 +362,11 @@ class UVA:
         if video_w is not None:
             rows = future.reshape(b * tf * s, -1)
             per = self._head_loss(
-                net.video_head, self.video_train_diffusion, rows, z.reshape(rows.shape[0], -1), k_v,
+                net.video_head,
+                self.video_train_diffusion,
+                rows,
+                z.reshape(rows.shape[0], -1),
+                k_v,
                 cfg.video_head.batch_mul,
             )
             w = video_w.reshape(-1)
@@ -358,7 +377,11 @@ class UVA:
             cond = net.action_head.agg(z)  # (B, A, D)
             a = actions.reshape(b * cfg.n_actions, cfg.act_dim)
             per = self._head_loss(
-                net.action_head.net, self.action_train_diffusion, a, cond.reshape(a.shape[0], -1), k_a,
+                net.action_head.net,
+                self.action_train_diffusion,
+                a,
+                cond.reshape(a.shape[0], -1),
+                k_a,
                 cfg.action_head.batch_mul,
             ).reshape(b, cfg.n_actions)
             action_loss = jnp.sum(per * action_w[:, None]) / jnp.maximum(jnp.sum(action_w) * cfg.n_actions, 1.0)
@@ -369,7 +392,11 @@ class UVA:
             cond = net.proprio_head.agg(z)
             tgt = target.reshape(b * cfg.n_actions, cfg.proprio_pred_dim)
             per = self._head_loss(
-                net.proprio_head.net, self.action_train_diffusion, tgt, cond.reshape(tgt.shape[0], -1), k_p,
+                net.proprio_head.net,
+                self.action_train_diffusion,
+                tgt,
+                cond.reshape(tgt.shape[0], -1),
+                k_p,
                 cfg.action_head.batch_mul,
             )
             metrics["proprio_loss"] = per.mean()
@@ -428,9 +455,16 @@ class UVA:
         cond = net.action_head.agg(z).reshape(b * cfg.n_actions, -1)
         cond_u = None if z_u is None else net.action_head.agg(z_u).reshape(b * cfg.n_actions, -1)
         a = self._sample_rows(
-            net.action_head.net, "action", cond, cond_u, cfg.action_cfg, key,
-            num_steps=num_steps, temperature=temperature, clip=cfg.action_head.clip_denoised,
-        )  # fmt: skip
+            net.action_head.net,
+            "action",
+            cond,
+            cond_u,
+            cfg.action_cfg,
+            key,
+            num_steps=num_steps,
+            temperature=temperature,
+            clip=cfg.action_head.clip_denoised,
+        )
         return a.reshape(b, cfg.n_actions, cfg.act_dim)
 
     def sample_actions(
@@ -533,9 +567,14 @@ class UVA:
 
         def trunk(tokens: Array, mask: Array, text_drop: bool = False) -> Array:
             inp = self._trunk_inputs(
-                obs, tokens, history, future_keep=~jnp.tile(mask, (1, tf)), history_real=True,
-                actions=actions, actions_real=actions_real,
-            )  # fmt: skip
+                obs,
+                tokens,
+                history,
+                future_keep=~jnp.tile(mask, (1, tf)),
+                history_real=True,
+                actions=actions,
+                actions_real=actions_real,
+            )
             if text_drop:
                 inp = self._with_text_drop(inp)
             return net.trunk(inp)
@@ -555,9 +594,16 @@ class UVA:
             scale_k = 1.0 + (scale - 1.0) * (s - cfg_len[k]) / s if cfg.cfg_schedule == "linear" else scale
             key, k_s = jax.random.split(st.key)
             new = self._sample_rows(
-                net.video_head, "video", gather(z), None if z_u is None else gather(z_u), scale_k, k_s,
-                num_steps=num_steps, temperature=temperature, clip=cfg.video_head.clip_denoised,
-            ).reshape(b, tf, n_max, c)  # fmt: skip
+                net.video_head,
+                "video",
+                gather(z),
+                None if z_u is None else gather(z_u),
+                scale_k,
+                k_s,
+                num_steps=num_steps,
+                temperature=temperature,
+                clip=cfg.video_head.clip_denoised,
+            ).reshape(b, tf, n_max, c)
             pos_w = jnp.where(valid[None], pos, s)  # out of range -> dropped
             bi = jnp.arange(b)[:, None]
             tok = jnp.swapaxes(st.tokens, 1, 2).at[bi, pos_w].set(jnp.swapaxes(new, 1, 2), mode="drop")
