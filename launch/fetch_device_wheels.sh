@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Download the wheels a GPU device run needs that its image lacks (it has jax 0.11.2, flax,
+# optax, orbax, chex, einops, numpy, imageio, msgpack; nothing else, and no network).
+# Usage: launch/fetch_device_wheels.sh [DEST=.wheels]   then carry DEST to the device and run
+#        pip install --no-index --no-deps DEST/*.whl && pip install --no-deps -e .
+set -euo pipefail
+dest=${1:-.wheels}
+mkdir -p "$dest"
+py=$(.ci/find_python.sh)
+# Exact pins from constraints.txt; pure-python wheels, plus the cp312 manylinux ones if needed.
+pkgs=(ml_collections absl-py PyYAML tqdm pytest pluggy iniconfig pytest-xdist execnet packaging)
+args=()
+for p in "${pkgs[@]}"; do
+  pin=$(grep -i -E "^${p//-/[-_]}==" constraints.txt || true)
+  args+=("${pin:-$p}")
+done
+"$py" -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
+  --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 --platform any -d "$dest" "${args[@]}"
+ls "$dest"
