@@ -22,12 +22,14 @@ def get_config(arg: str | None = None):
     if variant in ("paper", "pusht_m"):
         cfg.model = common.model()
     elif variant == "small":
-        # 96x96 frames -> 128x128 -> 8x8 tokens per frame (256 tokens for 4 future frames).
+        # 96x96 frames -> 128x128 -> 8x8 tokens per frame (256 tokens for 4 future frames); ~7 M
+        # trainable parameters so params + EMA + Adam moments stay under 128 MiB in fp32.
         cfg.model = common.model(
-            vae=common.vae(resolution=128, ch=64),
-            trunk=common.trunk("mar_base", width=256, encoder_depth=4, decoder_depth=4, num_heads=8),
+            vae=common.vae(resolution=128, ch=32),
+            trunk=common.trunk("mar_base", width=192, encoder_depth=4, decoder_depth=4, num_heads=6),
             video_head=common.head(clip_denoised=False, width=256, depth=3),
             action_head=common.head(clip_denoised=True, width=256, depth=3),
+            action_agg_pool=2,  # 8x8 grid pooled to 2x2: each cell 4x4 tokens, as in the paper model
         )
     else:
         cfg.model = common.tiny_model()
