@@ -165,3 +165,17 @@ def tiny_model(**kw) -> mlc.ConfigDict:
     )
     m.update(kw)
     return m
+
+
+def experiment(name: str, task: str, arg: str | None, variants: dict, default: str = "paper", **data_kw):
+    """Top-level config: ``task``, ``variant``, ``seed``, ``data`` and ``model = variants[variant]()``."""
+    variant = parse_arg(arg).variant or default
+    if variant not in variants:
+        raise ValueError(f"{name}: unknown variant {variant!r} ({'|'.join(variants)})")
+    cfg = mlc.ConfigDict()
+    cfg.task = task
+    cfg.variant = variant
+    cfg.seed = 42
+    cfg.data = data(**data_kw)
+    cfg.model = variants[variant]()
+    return cfg

@@ -9,17 +9,12 @@ from configs import common
 
 
 def get_config(arg: str | None = None):
-    a = common.parse_arg(arg)
-    variant = a.variant or "paper"
-    cfg = common.mlc.ConfigDict()
-    cfg.task = "toolhang"
-    cfg.variant = variant
-    cfg.seed = 42
-    cfg.data = common.data()
-    if variant == "paper":
-        cfg.model = common.model(image_size=240, act_dim=10)
-    elif variant == "tiny":
-        cfg.model = common.tiny_model(act_dim=10)
-    else:
-        raise ValueError(f"uva_toolhang: unknown variant {variant!r} (paper|tiny)")
-    return cfg
+    return common.experiment(
+        "uva_toolhang",
+        "toolhang",
+        arg,
+        {
+            "paper": lambda: common.model(image_size=240, act_dim=10),
+            "tiny": lambda: common.tiny_model(act_dim=10),
+        },
+    )

@@ -9,22 +9,17 @@ from __future__ import annotations
 
 from configs import common
 
-UMI_MODES = ("policy", "policy_planner")
+UMI = dict(act_dim=10, proprio_dim=16, proprio_steps=4, proprio_pred_dim=6, modes=("policy", "policy_planner"))
 
 
 def get_config(arg: str | None = None):
-    a = common.parse_arg(arg)
-    variant = a.variant or "paper"
-    cfg = common.mlc.ConfigDict()
-    cfg.task = "umi"
-    cfg.variant = variant
-    cfg.seed = 42
-    cfg.data = common.data(shift_action=False)
-    umi = dict(act_dim=10, proprio_dim=16, proprio_steps=4, proprio_pred_dim=6, modes=UMI_MODES)
-    if variant == "paper":
-        cfg.model = common.model(image_size=224, text_dim=512, compute_dtype="bfloat16", **umi)
-    elif variant == "tiny":
-        cfg.model = common.tiny_model(text_dim=16, text_tokens=4, **umi)
-    else:
-        raise ValueError(f"uva_umi: unknown variant {variant!r} (paper|tiny)")
-    return cfg
+    return common.experiment(
+        "uva_umi",
+        "umi",
+        arg,
+        {
+            "paper": lambda: common.model(image_size=224, text_dim=512, compute_dtype="bfloat16", **UMI),
+            "tiny": lambda: common.tiny_model(text_dim=16, text_tokens=4, **UMI),
+        },
+        shift_action=False,
+    )
