@@ -1,0 +1,89 @@
+"""PushT env-steps/s with 96x96 rendering (MJX physics + JAX renderer) at several batch sizes, next
+to gym-pusht 0.1.8's single-env CPU figure measured in the same run.
+
+    python benchmarks/env_throughput.py [--sizes 1,256,4096,16384] [--steps 30] [--no-pixels]
+      [--gym-steps 300]
+
+One figure = a jitted ``lax.scan`` of ``--steps`` vmapped env steps with random actions near the
+block (contact-rich), timed after compilation; gym-pusht runs ``--gym-steps`` steps in a loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import numpy as np
+
+from uva_jax.envs.pusht import PushTConfig, PushTEnv
+
+
+def mjx_rate(n: int, steps: int, pixels: bool) -> tuple[float, float]:
+    env = PushTEnv(PushTConfig(pixels=pixels))
+
+    def run(key):
+        st = jax.vmap(env.reset)(jax.random.split(key, n))
+
+        def body(st, k):
+            near = st.obs["state"][:, 2:4]
+            a = near + jax.random.uniform(k, (n, 2), minval=-80, maxval=80)
+            st = jax.vmap(env.step)(st, a)
+            return st, st.obs["pixels"][:, 0, 0, 0] if pixels else st.reward
+
+        return jax.lax.scan(body, st, jax.random.split(key, steps))[1]
+
+    f = jax.jit(run)
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(jax.random.key(0)))
+    compile_s = time.perf_counter() - t0
+    best = float("inf")
+    for r in range(3):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(jax.random.key(r + 1)))
+        best = min(best, time.perf_counter() - t0)
+    return n * steps / best, compile_s
+
+
+def gym_rate(steps: int) -> float:
+    import gym_pusht  # noqa: F401
+    import gymnasium as gym
+
+    env = gym.make("gym_pusht/PushT-v0", obs_type="pixels_agent_pos", render_mode="rgb_array")
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        block = np.array(env.unwrapped.block.position)
+        _, _, term, trunc, _ = env.step(block + rng.uniform(-80, 80, 2))
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--sizes", default="1,256,4096,16384")
+    p.add_argument("--steps", type=int, default=30)
+    p.add_argument("--gym-steps", type=int, default=300)
+    p.add_argument("--no-pixels", action="store_true")
+    args = p.parse_args()
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} | jax {jax.__version__}")
+    gym = None
+    if args.gym_steps:
+        try:
+            gym = gym_rate(args.gym_steps)
+        except ImportError:
+            print("gym-pusht not installed: skipping its baseline")
+    print(f"{'envs':>7} {'env-steps/s':>14} {'x gym-pusht':>12} {'compile s':>10}")
+    if gym:
+        print(f"{'gym':>7} {gym:>14,.0f} {1.0:>12.1f} {'-':>10}")
+    for n in [int(s) for s in args.sizes.split(",")]:
+        rate, comp = mjx_rate(n, args.steps, not args.no_pixels)
+        ratio = f"{rate / gym:.1f}" if gym else "-"
+        print(f"{n:>7} {rate:>14,.0f} {ratio:>12} {comp:>10.1f}")
+
+
+if __name__ == "__main__":
+    main()

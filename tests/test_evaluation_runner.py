@@ -1,0 +1,68 @@
+"""The vectorised runner's protocol (history padding, chunking, scoring) on a fake backend."""
+
+import jax
+import numpy as np
+
+from uva_jax.evaluation.runner import RunnerConfig, evaluate, replay_policy, wilson_interval
+
+
+class CountingBackend:
+    """1-D toy: the 'block' is the agent; reward = clip(x / 10); success at x >= 10."""
+
+    def __init__(self):
+        self.x = None
+
+    def reset(self, init_states, goals=None):
+        self.x = np.asarray(init_states, np.float32)[:, 0].copy()
+        self.done = np.zeros(len(self.x), bool)
+        return self._obs()
+
+    def _obs(self):
+        n = len(self.x)
+        pix = np.zeros((n, 4, 4, 3), np.uint8)
+        pix[..., 0] = np.clip(self.x * 20, 0, 255)[:, None, None].astype(np.uint8)
+        return {"pixels": pix, "agent_pos": np.stack([self.x, self.x], -1)}
+
+    def step_chunk(self, actions):
+        n, k = actions.shape[:2]
+        obs_seq = {"pixels": [], "agent_pos": []}
+        rew, done = np.zeros((n, k)), np.zeros((n, k), bool)
+        for j in range(k):
+            self.x = np.where(self.done, self.x, self.x + actions[:, j, 0])
+            self.done |= self.x >= 10
+            rew[:, j] = np.clip(self.x / 10, 0, 1)
+            done[:, j] = self.done
+            o = self._obs()
+            for key in obs_seq:
+                obs_seq[key].append(o[key])
+        return {key: np.stack(v, 1) for key, v in obs_seq.items()}, rew, done, rew
+
+
+def test_runner_scores_history_and_early_stop():
+    seen = []
+
+    def policy(params, hist, key):
+        seen.append(hist["agent_pos"].copy())
+        return np.ones((3, 8, 2), np.float32) * np.array([1.0, 0.5, 0.0])[:, None, None]
+
+    cfg = RunnerConfig(n_obs_steps=4, n_action_steps=4, max_steps=40, n_video=2, progress=False)
+    res = evaluate(CountingBackend(), policy, None, np.zeros((3, 5)), jax.random.key(0), seeds=[7, 8, 9], config=cfg)
+    assert seen[0].shape == (3, 4, 2) and np.all(seen[0] == 0)  # padded by repetition at reset
+    np.testing.assert_allclose(seen[1][0, :, 0], [1, 2, 3, 4])  # history of the last 4 steps
+    assert res.success.tolist() == [True, True, False]
+    np.testing.assert_allclose(res.max_reward, [1.0, 1.0, 0.0])
+    assert res.steps.tolist() == [10, 20, 40]
+    assert len(res.videos[0]) == 11  # reset frame + 10 steps until success
+    s = res.summary()
+    assert abs(s["mean_score"] - 2 / 3) < 1e-6 and s["n_episodes"] == 3
+    assert [r["seed"] for r in res.per_seed()] == [7, 8, 9]
+
+
+def test_replay_policy_and_interval():
+    acts = np.arange(20, dtype=np.float32).reshape(1, 10, 2)
+    pol = replay_policy(acts, n_action_steps=4)
+    np.testing.assert_array_equal(pol(None, {}, None)[0, :, 0], [0, 2, 4, 6])
+    np.testing.assert_array_equal(pol(None, {}, None)[0, :, 0], [8, 10, 12, 14])
+    np.testing.assert_array_equal(pol(None, {}, None)[0, :, 0], [16, 18, 18, 18])
+    lo, hi = wilson_interval(45, 50)
+    assert 0.78 < lo < 0.8 and 0.95 < hi < 0.97

@@ -1,0 +1,180 @@
+"""Vectorised closed-loop evaluation with a policy in the loop (Diffusion Policy / UVA protocol).
+
+N episodes run in parallel on a backend (``backends.MJXBackend`` or ``GymPushTBackend``). The
+policy sees an observation history of ``n_obs_steps`` frames (padded by repeating the first
+observation at reset), is called every ``n_action_steps`` env steps, and the first
+``n_action_steps`` actions of its chunk are executed. Scores: the max reward over each episode
+(``test/mean_score`` in Diffusion Policy) and success (coverage > 0.95 at any step).
+
+A policy is any ``(params, obs_history, key) -> action_chunk`` with ``obs_history`` a dict of
+arrays (N, n_obs_steps, ...) and the chunk (N, >= n_action_steps, 2) in env units (pixels), so UVA,
+baselines, replay and remote policies plug in the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+Policy = Callable[[Any, dict[str, np.ndarray], jax.Array], Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class RunnerConfig:
+    n_obs_steps: int = 16
+    n_action_steps: int = 8
+    max_steps: int = 300
+    obs_keys: tuple[str, ...] = ("pixels", "agent_pos", "state", "goal_pose")
+    n_video: int = 4  # rollout videos of the first k episodes
+    video_fps: int = 10
+    progress: bool = True
+
+
+@dataclasses.dataclass
+class EvalResult:
+    seeds: list[int]
+    max_reward: np.ndarray  # (N,)
+    success: np.ndarray  # (N,) bool
+    steps: np.ndarray  # (N,) env steps executed (until success or the limit)
+    videos: list[np.ndarray]  # first k episodes, (T, H, W, 3) uint8 each
+
+    @property
+    def mean_score(self) -> float:
+        return float(self.max_reward.mean())
+
+    def summary(self) -> dict[str, Any]:
+        n = len(self.max_reward)
+        sr = float(self.success.mean())
+        lo, hi = wilson_interval(int(self.success.sum()), n)
+        sem = float(self.max_reward.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+        return {
+            "n_episodes": n,
+            "mean_score": self.mean_score,
+            "mean_score_ci95": [self.mean_score - 1.96 * sem, self.mean_score + 1.96 * sem],
+            "success_rate": sr,
+            "success_ci95": [lo, hi],
+            "mean_steps": float(self.steps.mean()),
+        }
+
+    def per_seed(self) -> list[dict[str, Any]]:
+        return [
+            {"seed": int(s), "max_reward": float(r), "success": bool(ok), "steps": int(t)}
+            for s, r, ok, t in zip(self.seeds, self.max_reward, self.success, self.steps, strict=True)
+        ]
+
+    def write(self, out_dir: str | Path, fps: int = 10) -> None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "summary.json").write_text(json.dumps(self.summary(), indent=2))
+        (out / "per_seed.json").write_text(json.dumps(self.per_seed(), indent=2))
+        for i, v in enumerate(self.videos):
+            write_video(out / f"rollout_{self.seeds[i]}.gif", v, fps)
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def write_video(path: str | Path, frames: np.ndarray, fps: int = 10) -> None:
+    """mp4 when an ffmpeg backend is installed and the suffix asks for it, else a gif."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    if path.suffix == ".mp4":
+        try:
+            imageio.mimsave(path, list(frames), fps=fps)
+            return
+        except Exception:  # noqa: BLE001 - no ffmpeg plugin: fall back to gif
+            path = path.with_suffix(".gif")
+    imageio.mimsave(path, list(frames), duration=1.0 / fps, loop=0)
+
+
+def evaluate(
+    backend: Any,
+    policy: Policy,
+    params: Any,
+    init_states: np.ndarray,
+    key: jax.Array,
+    *,
+    seeds: Sequence[int] | None = None,
+    goals: np.ndarray | None = None,
+    config: RunnerConfig = RunnerConfig(),
+) -> EvalResult:
+    """Run ``len(init_states)`` episodes to success or ``max_steps`` and score them."""
+    n = len(init_states)
+    seeds = list(range(n)) if seeds is None else list(seeds)
+    obs = backend.reset(np.asarray(init_states), goals)
+    keys = [k for k in config.obs_keys if k in obs]
+    hist = {k: np.repeat(obs[k][:, None], config.n_obs_steps, axis=1) for k in keys}
+    max_reward = np.zeros(n, np.float32)
+    success = np.zeros(n, bool)
+    steps = np.zeros(n, np.int32)
+    nv = min(config.n_video, n) if "pixels" in obs else 0
+    videos: list[list[np.ndarray]] = [[obs["pixels"][i]] for i in range(nv)]
+
+    n_calls = math.ceil(config.max_steps / config.n_action_steps)
+    it = range(n_calls)
+    if config.progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"eval {n} episodes", leave=False)
+    t = 0
+    for c in it:
+        k = min(config.n_action_steps, config.max_steps - t)
+        chunk = np.asarray(policy(params, hist, jax.random.fold_in(key, c)))
+        if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[1] < k or chunk.shape[2] != 2:
+            raise ValueError(f"policy returned actions of shape {chunk.shape}; expected ({n}, >={k}, 2)")
+        was_done = success.copy()
+        obs_seq, rew, done, _ = backend.step_chunk(chunk[:, :k])
+        max_reward = np.maximum(max_reward, rew.max(1))
+        success |= done.any(1)
+        # steps until (and including) the first success, or all k
+        first = np.where(done.any(1), done.argmax(1) + 1, k)
+        steps += np.where(was_done, 0, first).astype(np.int32)
+        for key_ in keys:
+            hist[key_] = np.concatenate([hist[key_], obs_seq[key_]], axis=1)[:, -config.n_obs_steps :]
+        for i in range(nv):
+            if not was_done[i]:
+                videos[i].extend(obs_seq["pixels"][i, : first[i]])
+        t += k
+        if success.all():
+            break
+    return EvalResult(seeds, max_reward, success, steps, [np.stack(v) for v in videos])
+
+
+# ---- simple policies ---------------------------------------------------------------------------
+def replay_policy(actions: np.ndarray, n_action_steps: int = 8) -> Policy:
+    """Replays fixed per-episode action sequences (N, T, 2); pads with the last action."""
+    actions = np.asarray(actions, np.float32)
+    state = {"t": 0}
+
+    def policy(params, obs_history, key):
+        t = state["t"]
+        idx = np.minimum(np.arange(t, t + n_action_steps), actions.shape[1] - 1)
+        state["t"] = t + n_action_steps
+        return actions[:, idx]
+
+    return policy
+
+
+def constant_policy(n_action_steps: int = 8) -> Policy:
+    """Holds the agent where it is (the 'zero' policy of a position-controlled env)."""
+
+    def policy(params, obs_history, key):
+        pos = obs_history["agent_pos"][:, -1]
+        return np.repeat(pos[:, None], n_action_steps, axis=1)
+
+    return policy
