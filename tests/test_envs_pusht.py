@@ -1,0 +1,106 @@
+"""MJX PushT / PushT-M: benchmark samplers, physics fidelity against gym-pusht, API, wrappers, runner."""
+
+import gym_pusht  # noqa: F401
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from uva_jax.envs import pusht_geometry as geo
+from uva_jax.envs import samplers
+from uva_jax.envs.pusht import PushTConfig, PushTEnv, make_pusht
+from uva_jax.evaluation.backends import MJXBackend
+from uva_jax.evaluation.crosscheck import run_crosscheck
+from uva_jax.evaluation.runner import RunnerConfig, constant_policy, evaluate
+
+
+@pytest.fixture(scope="module")
+def env():
+    return PushTEnv(PushTConfig())
+
+
+@pytest.fixture(scope="module")
+def jstep(env):
+    return jax.jit(jax.vmap(env.step))
+
+
+def test_samplers_match_the_benchmarks():
+    ref = gym.make("gym_pusht/PushT-v0", obs_type="state")
+    for seed in (0, 7, 100000):
+        obs, _ = ref.reset(seed=seed)
+        s = samplers.gym_pusht_state(seed)
+        origin = np.asarray(geo.legacy_origin(jnp.asarray(s[2:4], jnp.float32), jnp.float32(s[4])))
+        np.testing.assert_allclose(obs[:2], s[:2])
+        np.testing.assert_allclose(obs[2:4], origin, atol=1e-3)
+        np.testing.assert_allclose(obs[4], s[4] % (2 * np.pi), atol=1e-6)
+    # Diffusion Policy's legacy RandomState sampler, test seed 100000
+    np.testing.assert_allclose(samplers.dp_legacy_state(100000)[:2], [235, 124])
+    assert samplers.states_for_seeds(samplers.DP_TEST_SEEDS).shape == (50, 5)
+
+
+def test_physics_matches_gym_pusht_after_contact_rich_pushes():
+    res = run_crosscheck(n_episodes=12, steps=60)
+    e = res["pos_err_px@60"]
+    assert np.median(res["displacement_px"]) > 50  # the pushes really moved the T
+    assert np.median(e) <= 0.5, e
+    assert np.percentile(e, 90) <= 2.0, e
+    assert np.median(res["ang_err_deg@60"]) <= 0.5
+
+
+def test_reset_step_reward_and_success(env, jstep):
+    goal = jnp.asarray(geo.GOAL_POSE)
+    # start with the block exactly on the goal (origin given directly: undo the legacy rotation)
+    s5 = jnp.concatenate([jnp.array([60.0, 60.0]), goal[:2] - geo.legacy_origin(jnp.zeros(2), goal[2]), goal[2:]])
+    far = jnp.array([60.0, 60.0, 120.0, 400.0, 0.0])
+    st = jax.vmap(env.reset_to_state)(jnp.stack([s5, far]))
+    assert st.obs["pixels"].shape == (2, 96, 96, 3) and st.obs["pixels"].dtype == jnp.uint8
+    assert set(st.obs) == {"pixels", "agent_pos", "state", "keypoints", "goal_pose"}
+    np.testing.assert_allclose(st.info["coverage"], [1.0, 0.0], atol=1e-5)
+    st = jstep(st, jnp.array([[60.0, 60.0], [60.0, 60.0]]))
+    assert st.done.tolist() == [1.0, 0.0] and float(st.reward[0]) == 1.0
+    np.testing.assert_allclose(jax.vmap(env.block_pose)(st)[0], goal, atol=1e-4)  # untouched T stays
+    # the agent follows the PD law: 10 sub-steps toward a target
+    st = jstep(st, jnp.array([[160.0, 60.0], [160.0, 60.0]]))
+    assert 60.0 < float(st.obs["agent_pos"][1, 0]) < 160.0
+
+
+def test_pusht_m_goals_are_random_inside_and_drawn():
+    env = make_pusht("pusht_m")
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 8))
+    goals = np.asarray(st.obs["goal_pose"])
+    assert len({tuple(np.round(g, 2)) for g in goals}) == 8
+    v = np.asarray(geo.block_vertices(jnp.asarray(goals))).reshape(8, -1, 2)
+    assert v.min() >= geo.WALL_INNER_LO + 20 and v.max() <= geo.WALL_INNER_HI - 20
+    green = np.all(np.asarray(st.obs["pixels"]) == np.array(geo.GOAL_COLOR, np.uint8), axis=-1).sum((1, 2))
+    assert np.all(green > 50)  # the goal T is visible in every image
+
+
+def test_brax_wrappers_and_gymnasium_adapter(env):
+    from brax.envs.wrappers.training import wrap
+
+    wrapped = wrap(env, episode_length=5, action_repeat=1)
+    st = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 3))  # brax wants raw uint32 keys
+    st = jax.jit(wrapped.step)(st, jnp.full((3, 2), 256.0))
+    assert st.obs["pixels"].shape == (3, 96, 96, 3) and "truncation" in st.info
+
+    from uva_jax.envs.gym_adapter import PushTVectorEnv
+
+    venv = PushTVectorEnv(2)
+    obs, _ = venv.reset(seed=[0, 7])
+    ref = gym.make("gym_pusht/PushT-v0", obs_type="state")
+    for i, seed in enumerate((0, 7)):
+        np.testing.assert_allclose(obs["agent_pos"][i], ref.reset(seed=seed)[0][:2])
+    obs, rew, term, trunc, info = venv.step(np.full((2, 2), 256.0, np.float32))
+    assert obs["pixels"].shape == (2, 96, 96, 3) and rew.shape == (2,) and term.dtype == bool
+
+
+def test_runner_on_mjx_backend(env):
+    states = samplers.states_for_seeds(samplers.DP_TEST_SEEDS[:2])
+    cfg = RunnerConfig(n_obs_steps=3, n_action_steps=4, max_steps=8, n_video=1, progress=False)
+    res = evaluate(
+        MJXBackend(env), constant_policy(4), None, states, jax.random.key(0), seeds=[100000, 100001], config=cfg
+    )
+    assert res.steps.tolist() == [8, 8] and not res.success.any()
+    assert res.videos[0].shape == (9, 96, 96, 3)
+    assert 0.0 <= res.mean_score <= 1.0
