@@ -8,12 +8,16 @@ dest=${1:-.wheels}
 mkdir -p "$dest"
 py=$(.ci/find_python.sh)
 # Exact pins from constraints.txt; pure-python wheels, plus the cp312 manylinux ones if needed.
-pkgs=(ml_collections absl-py PyYAML tqdm pytest pluggy iniconfig pytest-xdist execnet packaging)
+pkgs=(ml_collections absl-py PyYAML tqdm pytest pluggy iniconfig pytest-xdist execnet packaging
+  # simulation (uva_jax.envs) and the gym-pusht reference (its cv2 is not carried: 58 MB)
+  mujoco mujoco-core mujoco-mjx brax jaxopt trimesh glfw etils
+  gymnasium farama-notifications cloudpickle gym-pusht pymunk pygame shapely cffi pycparser)
 args=()
 for p in "${pkgs[@]}"; do
   pin=$(grep -i -E "^${p//-/[-_]}==" constraints.txt || true)
   args+=("${pin:-$p}")
 done
 "$py" -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
-  --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 --platform any -d "$dest" "${args[@]}"
+  --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux_2_24_x86_64 \
+  --platform manylinux_2_27_x86_64 --platform manylinux_2_28_x86_64 --platform any -d "$dest" "${args[@]}"
 ls "$dest"

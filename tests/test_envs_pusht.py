@@ -95,12 +95,26 @@ def test_brax_wrappers_and_gymnasium_adapter(env):
     assert obs["pixels"].shape == (2, 96, 96, 3) and rew.shape == (2,) and term.dtype == bool
 
 
-def test_runner_on_mjx_backend(env):
-    states = samplers.states_for_seeds(samplers.DP_TEST_SEEDS[:2])
+def test_runner_on_mjx_backend_sharded_over_devices(env):
+    n = len(jax.devices())  # 8 simulated CPU devices in the tests
+    states = samplers.states_for_seeds(samplers.DP_TEST_SEEDS[:n])
     cfg = RunnerConfig(n_obs_steps=3, n_action_steps=4, max_steps=8, n_video=1, progress=False)
+    backend = MJXBackend(env)
     res = evaluate(
-        MJXBackend(env), constant_policy(4), None, states, jax.random.key(0), seeds=[100000, 100001], config=cfg
+        backend, constant_policy(4), None, states, jax.random.key(0), seeds=samplers.DP_TEST_SEEDS[:n], config=cfg
     )
-    assert res.steps.tolist() == [8, 8] and not res.success.any()
+    spec = backend.state.obs["agent_pos"].sharding.spec
+    assert n == 1 or spec[0] == "env"  # episodes are split over the devices
+    assert res.steps.tolist() == [8] * n and not res.success.any()
     assert res.videos[0].shape == (9, 96, 96, 3)
     assert 0.0 <= res.mean_score <= 1.0
+
+
+def test_expert_in_mjx_and_replayed_in_gym_pusht():
+    from uva_jax.evaluation.expert_rollouts import expert_rollouts, replay_in_gym_pusht
+
+    states = samplers.states_for_seeds(samplers.DP_TEST_SEEDS[:4])
+    r = expert_rollouts(states, jax.random.key(0))
+    assert r.success.sum() >= 3, r.max_coverage
+    rp = replay_in_gym_pusht(states, r.actions, r.steps)
+    assert rp["success"].sum() >= 3, rp["max_coverage"]
