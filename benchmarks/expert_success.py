@@ -28,24 +28,10 @@ import numpy as np
 
 from uva_jax.envs import pusht_geometry as geo
 from uva_jax.envs.experts import ExpertParams, pusht_expert_act, pusht_expert_act_batch, pusht_expert_init
+from uva_jax.envs.samplers import dp_legacy_state
 
 warnings.filterwarnings("ignore", category=UserWarning)
 warnings.filterwarnings("ignore", category=DeprecationWarning)
-
-
-def dp_legacy_state(seed: int) -> np.ndarray:
-    """Diffusion Policy's ``PushTEnv`` initial state for a legacy seed."""
-    rs = np.random.RandomState(seed)
-    return np.array(
-        [
-            rs.randint(50, 450),
-            rs.randint(50, 450),
-            rs.randint(100, 400),
-            rs.randint(100, 400),
-            rs.randn() * 2 * np.pi - np.pi,
-        ],
-        np.float64,
-    )
 
 
 def pusht_m_goal(seed: int, margin: float = 20.0) -> np.ndarray:
