@@ -1,0 +1,114 @@
+"""grain input pipeline: episodes -> windows -> normalised, augmented batches.
+
+Deterministic given the seed (shuffle and per-window augmentation draw from grain's seeded
+streams), sharded per host (``shard_index::shard_count`` over the shuffled window order, so the
+hosts together see the global order), and checkpointable: ``iterator.get_state()`` /
+``set_state()`` resume mid-epoch with the identical rest of the sequence. Several sources can be
+mixed with weights (e.g. PushT demos + action-free video); every window carries ``has_actions``
+so the trainer never applies an action loss where there are no actions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import grain
+import numpy as np
+
+from uva_jax.data.transforms import AugmentConfig, MinMaxNormalizer, augment_clip
+from uva_jax.data.windows import WindowSpec, extract_window, window_starts
+
+
+@dataclasses.dataclass(frozen=True)
+class LoaderConfig:
+    batch_size: int = 32
+    seed: int = 0
+    shuffle: bool = True
+    num_epochs: int | None = None  # None = repeat forever
+    augment: AugmentConfig | None = AugmentConfig()
+    drop_remainder: bool = True
+    shard_index: int = 0
+    shard_count: int = 1
+    act_dim: int = 2
+
+
+class WindowSource:
+    """Random access over all windows of an episode source (``__len__``/``__getitem__``)."""
+
+    def __init__(self, episodes: Any, spec: WindowSpec, normalizers: Mapping[str, MinMaxNormalizer], act_dim: int):
+        self.episodes = episodes
+        self.spec = spec
+        self.normalizers = dict(normalizers)
+        self.act_dim = act_dim
+        if hasattr(episodes, "lengths"):
+            lengths = list(episodes.lengths)
+        else:
+            lengths = [_length(episodes[i]) for i in range(len(episodes))]
+        self.index = window_starts(lengths, spec)
+        self._cache: dict[int, Any] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _episode(self, e: int) -> Any:
+        ep = self._cache.get(e)
+        if ep is None:
+            ep = self.episodes[e]
+            if len(self._cache) > 8:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[e] = ep
+        return ep
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        e, start = self.index[int(i)]
+        w = extract_window(self._episode(int(e)), int(start), self.spec)
+        if "actions" in w:
+            if "action" in self.normalizers:
+                w["actions"] = self.normalizers["action"].normalize(w["actions"])
+        else:
+            w["actions"] = np.zeros((self.spec.n_actions, self.act_dim), np.float32)
+        if "agent_pos" in w and "agent_pos" in self.normalizers:
+            w["agent_pos"] = self.normalizers["agent_pos"].normalize(w["agent_pos"])
+        w["episode_index"] = np.int64(e)
+        w["window_start"] = np.int64(start)
+        return w
+
+
+def _length(ep: Mapping[str, Any]) -> int:
+    return int(ep["length"]) if "length" in ep else len(ep["frames"])
+
+
+def _augment(cfg: AugmentConfig):
+    def fn(w: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+        clip = np.concatenate([w["history_frames"], w["future_frames"]], 0)
+        clip = augment_clip(clip, rng, cfg)
+        n = len(w["history_frames"])
+        return {**w, "history_frames": clip[:n], "future_frames": clip[n:]}
+
+    return fn
+
+
+def window_dataset(source: WindowSource, cfg: LoaderConfig) -> grain.MapDataset:
+    ds = grain.MapDataset.source(source)
+    if cfg.shuffle:
+        ds = ds.seed(cfg.seed).shuffle()
+    return ds
+
+
+def make_loader(
+    sources: Sequence[WindowSource] | WindowSource, cfg: LoaderConfig, weights: Sequence[float] | None = None
+) -> grain.IterDataset:
+    """Batched iterable dataset; ``iter(...)`` gives a checkpointable iterator of numpy batches."""
+    if isinstance(sources, WindowSource):
+        sources = [sources]
+    parts = [window_dataset(s, dataclasses.replace(cfg, seed=cfg.seed + 7919 * k)) for k, s in enumerate(sources)]
+    ds = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
+    ds = ds.repeat(cfg.num_epochs)
+    if cfg.shard_count > 1:
+        ds = ds[cfg.shard_index :: cfg.shard_count]
+    if cfg.augment is not None:
+        ds = ds.seed(cfg.seed + 1).random_map(_augment(cfg.augment))
+    ds = ds.batch(cfg.batch_size, drop_remainder=cfg.drop_remainder)
+    return ds.to_iter_dataset()
