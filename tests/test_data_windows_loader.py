@@ -126,3 +126,30 @@ def test_loader_determinism_resume_sharding_and_mixing():
     )
     flags = np.concatenate([m["has_actions"] for m in mixed])
     assert flags.any() and (~flags).any()
+
+
+def test_latent_cache_feeds_moments_of_one_variant(tmp_path):
+    from uva_jax.data.latent_cache import CachedEpisodes, LatentCache, build_latent_cache
+
+    eps = [episode(36, seed=i) for i in range(2)]
+
+    def encode(frames):  # a fake "VAE": moments carry the step index in the mean channel
+        m = np.zeros((len(frames), 2, 2, 4), np.float32)
+        m[..., 0] = frames[:, 0, 0, 0].astype(np.float32)[:, None, None]
+        m[..., 2:] = -5.0
+        return m
+
+    build_latent_cache(eps, encode, tmp_path, variants=2, augment=AugmentConfig(crop_p=0, blur_p=1.0), progress=False)
+    cache = LatentCache(tmp_path)
+    assert cache[0].shape == (3, 36, 2, 2, 4) and cache[0].dtype == np.float16
+    src = _source(CachedEpisodes(eps, cache), WindowSpec())
+    batch = next(iter(make_loader(src, LoaderConfig(batch_size=4, seed=1, augment=AugmentConfig()))))
+    assert batch["history_moments"].shape == (4, 4, 2, 2, 4) and "history_frames" not in batch
+    plain = next(iter(make_loader(src, LoaderConfig(batch_size=4, seed=1, augment=None))))
+    ref = [
+        extract_window(eps[int(e)], int(s), WindowSpec())
+        for e, s in zip(plain["episode_index"], plain["window_start"], strict=True)
+    ]
+    np.testing.assert_array_equal(
+        plain["history_moments"][..., 0, 0, 0], [r["history_frames"][:, 0, 0, 0] for r in ref]
+    )

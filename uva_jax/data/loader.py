@@ -80,8 +80,14 @@ def _length(ep: Mapping[str, Any]) -> int:
     return int(ep["length"]) if "length" in ep else len(ep["frames"])
 
 
+def _select_variant(w: dict[str, Any], v: int) -> dict[str, Any]:
+    return {**w, "history_moments": w["history_moments"][v], "future_moments": w["future_moments"][v]}
+
+
 def _augment(cfg: AugmentConfig):
     def fn(w: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+        if "history_moments" in w:  # cached latents: augmentation = one of the cached variants
+            return _select_variant(w, int(rng.integers(len(w["history_moments"]))))
         clip = np.concatenate([w["history_frames"], w["future_frames"]], 0)
         clip = augment_clip(clip, rng, cfg)
         n = len(w["history_frames"])
@@ -110,5 +116,7 @@ def make_loader(
         ds = ds[cfg.shard_index :: cfg.shard_count]
     if cfg.augment is not None:
         ds = ds.seed(cfg.seed + 1).random_map(_augment(cfg.augment))
+    else:
+        ds = ds.map(lambda w: _select_variant(w, 0) if "history_moments" in w else w)
     ds = ds.batch(cfg.batch_size, drop_remainder=cfg.drop_remainder)
     return ds.to_iter_dataset()

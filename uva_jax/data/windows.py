@@ -100,10 +100,13 @@ def extract_window(episode: Mapping[str, Any], start: int, spec: WindowSpec) -> 
     """The model inputs of one window: history/future frames, actions (if any), agent_pos."""
     n = int(episode["length"]) if "length" in episode else len(episode["frames"])
     fi = window_time_index(n, start, spec.frame_indices)
-    out: dict[str, Any] = {
-        "history_frames": episode["frames"][fi[: spec.n_history]],
-        "future_frames": episode["frames"][fi[spec.n_history :]],
-    }
+    out: dict[str, Any] = {}
+    if "moments" in episode:  # latent cache: (variants, T, h, w, 2z); the loader picks a variant
+        out["history_moments"] = np.asarray(episode["moments"][:, fi[: spec.n_history]])
+        out["future_moments"] = np.asarray(episode["moments"][:, fi[spec.n_history :]])
+    else:
+        out["history_frames"] = episode["frames"][fi[: spec.n_history]]
+        out["future_frames"] = episode["frames"][fi[spec.n_history :]]
     if episode.get("actions") is not None:
         out["actions"] = episode["actions"][window_time_index(n, start, spec.action_indices)]
         out["has_actions"] = np.bool_(True)
