@@ -78,7 +78,7 @@ def _resize_bilinear(x: np.ndarray, h: int, w: int) -> np.ndarray:
         np.add.at(m, (np.arange(n_out), i1), lam)
         return m
 
-    return np.einsum("oh,...hwc,pw->...opc", mat(x.shape[-3], h), x, mat(x.shape[-2], w))
+    return np.einsum("oh,...hwc,pw->...opc", mat(x.shape[-3], h), x, mat(x.shape[-2], w), optimize=True)
 
 
 def _gaussian_blur(x: np.ndarray, k: int, sigma: float) -> np.ndarray:

@@ -1,0 +1,177 @@
+"""robomimic / LIBERO hdf5 demo files.
+
+Layout::
+
+    data/                      attrs: "problem_info" (LIBERO: JSON with "language_instruction"), "env_args", ...
+      demo_0/
+        actions                (T, act_dim) float
+        obs/<image_key>        (T, H, W, 3) uint8   robomimic "agentview_image", LIBERO "agentview_rgb"
+        obs/<low-dim keys>     (T, d)  robomimic robot0_eef_pos / robot0_eef_quat / robot0_gripper_qpos,
+                                       LIBERO ee_pos / ee_ori / gripper_states / joint_states
+      demo_1/ ...
+
+Demos are read in numeric order of ``k`` in ``demo_k`` (demo_2 before demo_10). Low-dim keys are concatenated, in
+the order given, into ``state``. Language: the ``language`` option, else ``problem_info["language_instruction"]``,
+else derived from the file name the way the LIBERO file names encode it
+(``KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5`` -> ``"turn on the stove"``: leading upper-case scene tokens and the
+``_demo`` suffix dropped, underscores to spaces). LIBERO images are stored upside down; ``libero_orient=True`` applies
+what official UVA does (``rot90(k=2)`` over H, W then a flip along W), or use ``rot90_k`` / ``flip_w`` directly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import numpy as np
+
+from data_pipelines.importers import DataError, Episode, emit_episodes, guard
+
+ROBOMIMIC_STATE_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+LIBERO_STATE_KEYS = ("ee_pos", "ee_ori", "gripper_states")
+IMAGE_KEY_CANDIDATES = ("agentview_image", "agentview_rgb")
+
+
+def language_from_filename(path: str | os.PathLike[str]) -> str:
+    """``.../KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5`` -> ``"turn on the stove"`` (LIBERO naming)."""
+    stem = os.path.basename(os.fspath(path))
+    stem = re.sub(r"(\.hdf5|\.h5)$", "", stem)
+    stem = re.sub(r"_demo$", "", stem)
+    words = stem.split("_")
+    while words and words[0] and words[0] == words[0].upper() and any(c.isalpha() for c in words[0]):
+        words.pop(0)  # KITCHEN, SCENE3, LIVING, ROOM, ...
+    return " ".join(w for w in words if w)
+
+
+def _demo_index(name: str) -> int:
+    m = re.fullmatch(r"demo_(\d+)", name)
+    return int(m.group(1)) if m else -1
+
+
+def iter_episodes(
+    path: str | os.PathLike[str],
+    *,
+    image_key: str | None = None,
+    action_key: str = "actions",
+    state_keys: Sequence[str] | None = None,
+    language: str | None = None,
+    language_from_name: bool = True,
+    libero_orient: bool = False,
+    rot90_k: int = 0,
+    flip_w: bool = False,
+    demos: Sequence[str] | None = None,
+    drop_actions: bool = False,
+    skip_bad: bool = False,
+    allow_nan: bool = False,
+    min_length: int = 1,
+) -> Iterator[Episode]:
+    """Yield the demos of a robomimic / LIBERO hdf5 file as episodes.
+
+    Args:
+        path: the ``.hdf5`` file.
+        image_key: obs key of the camera (default: ``agentview_image`` or ``agentview_rgb``, whichever exists).
+        action_key: dataset of actions in each demo; if no demo has it the file is action-free.
+        state_keys: low-dim obs keys concatenated into ``state``; default the robomimic or LIBERO eef/gripper keys
+            when all present, else no state. Pass ``()`` for none.
+        language: instruction for every demo (overrides the file's ``problem_info`` and the file name).
+        language_from_name: fall back to :func:`language_from_filename` when the file has no instruction.
+        libero_orient: shortcut for ``rot90_k=2, flip_w=True``.
+        rot90_k, flip_w: image re-orientation, applied in that order.
+        demos: demo group names to read (default all ``demo_*`` in numeric order).
+        drop_actions, skip_bad, allow_nan, min_length: see :mod:`data_pipelines.importers`.
+    """
+    import h5py
+
+    source = os.fspath(path)
+    if not os.path.isfile(source):
+        raise DataError("file not found", source=source, field="<file>")
+    if libero_orient:
+        rot90_k, flip_w = 2, True
+    f = guard(lambda: h5py.File(source, "r"), source=source, field="<file>")
+    with f:
+        if "data" not in f:
+            raise DataError("no 'data' group", source=source, field="data")
+        data = f["data"]
+        lang = language
+        if lang is None and "problem_info" in data.attrs:
+            raw = data.attrs["problem_info"]
+            raw = raw.decode() if isinstance(raw, bytes) else str(raw)
+            info = guard(lambda: json.loads(raw), source=source, field="problem_info")
+            lang = info.get("language_instruction") if isinstance(info, dict) else None
+            if isinstance(lang, list):  # some LIBERO files store the instruction as a list of words / strings
+                lang = " ".join(lang)
+        if lang is None and language_from_name:
+            lang = language_from_filename(source) or None
+        names = list(demos) if demos is not None else sorted((k for k in data if _demo_index(k) >= 0), key=_demo_index)
+        if not names:
+            raise DataError("no demo_* groups", source=source, field="data")
+        first = data[names[0]] if names[0] in data else None
+        # the file has actions if any demo has them; then every demo must
+        has_actions = any(action_key in data[k] for k in data if _demo_index(k) >= 0)
+        obs0: Any = first["obs"] if first is not None and "obs" in first else {}
+        cam = image_key
+        if cam is None:
+            cam = next((k for k in IMAGE_KEY_CANDIDATES if k in obs0), None)
+            if cam is None:
+                cam = next((k for k in obs0 if getattr(obs0[k], "ndim", 0) == 4), None)
+            if cam is None:
+                raise DataError(
+                    "no image key found in obs (pass image_key=)", source=source, episode=names[0], field="frames"
+                )
+        if state_keys is None:
+            state_keys = next(
+                (ks for ks in (ROBOMIMIC_STATE_KEYS, LIBERO_STATE_KEYS) if all(k in obs0 for k in ks)), ()
+            )
+
+        def make(name: str):
+            def load() -> Episode:
+                if name not in data:
+                    raise DataError("demo group not found", source=source, episode=name, field="<demo>")
+                g = data[name]
+
+                def read(key: str, field: str) -> np.ndarray:
+                    if key not in g:
+                        raise DataError(f"dataset {name}/{key} not found", source=source, episode=name, field=field)
+                    return guard(lambda: np.asarray(g[key][()]), source=source, episode=name, field=field)
+
+                frames = read(f"obs/{cam}", "frames")
+                if frames.ndim == 4:
+                    if rot90_k % 4:
+                        frames = np.rot90(frames, k=rot90_k, axes=(1, 2))
+                    if flip_w:
+                        frames = frames[:, :, ::-1]
+                    frames = np.ascontiguousarray(frames)
+                ep: Episode = {"episode_id": name, "frames": frames}
+                if has_actions and not drop_actions:
+                    ep["actions"] = read(action_key, "actions")
+                if state_keys:
+                    parts = []
+                    for k in state_keys:
+                        a = read(f"obs/{k}", "state")
+                        parts.append(a.reshape(len(a), -1))
+                    if len({len(p) for p in parts}) != 1:
+                        raise DataError(
+                            f"state keys {list(state_keys)} have different lengths",
+                            source=source,
+                            episode=name,
+                            field="state",
+                        )
+                    ep["state"] = np.concatenate(parts, axis=1)
+                if lang:
+                    ep["language"] = lang
+                return ep
+
+            return name, load
+
+        yield from emit_episodes(
+            source,
+            (make(n) for n in names),
+            require_actions=has_actions,
+            drop_actions=drop_actions,
+            skip_bad=skip_bad,
+            allow_nan=allow_nan,
+            min_length=min_length,
+        )
