@@ -497,3 +497,35 @@ def test_rlds_tfds_array_record_dir(tmp_path: Path) -> None:
 def test_unknown_format() -> None:
     with pytest.raises(ValueError, match="unknown dataset format"):
         import_episodes("csv", "x")
+
+
+# ---------------------------------------------------------------- windows equal across formats
+
+
+@pytest.mark.parametrize("fmt", ["zarr", "hdf5", "lerobot"])
+def test_importers_give_the_native_windows(tmp_path: Path, fmt: str) -> None:
+    from uva_jax.data.windows import WindowSpec, extract_window, window_starts
+
+    eps = synth()
+    if fmt == "zarr":
+        path = tmp_path / "replay.zarr"
+        write_zarr(path, eps)
+    elif fmt == "hdf5":
+        path = tmp_path / "demo.hdf5"
+        write_hdf5(path, eps)
+    else:
+        path = tmp_path / "lerobot"
+        write_lerobot_v21(path, eps)
+    imported = list(import_episodes(fmt, str(path)))
+    if fmt == "hdf5":
+        imported = imported[::-1]  # the test file stores eps[k] as demo_{10, 2, 0}[k]; demos import in numeric order
+    spec = WindowSpec(
+        horizon=8, pad_before=1, pad_after=3, frame_stride=2, frame_offset=1, n_history=2, n_future=2, n_actions=4
+    )
+    native = [{"frames": e["frames"], "actions": e["actions"], "length": len(e["frames"])} for e in eps]
+    idx = window_starts([e["length"] for e in native], spec)
+    assert np.array_equal(idx, window_starts([e["length"] for e in imported], spec))
+    for e, s in idx:
+        a, b = extract_window(native[e], s, spec), extract_window(imported[e], s, spec)
+        for k in ("history_frames", "future_frames", "actions"):
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{fmt} window ({e}, {s}) {k}")
