@@ -45,7 +45,29 @@ def mjx_rate(n: int, steps: int, pixels: bool) -> tuple[float, float]:
     return n * steps / best, compile_s
 
 
+def _cv2_fallback() -> str:
+    """gym-pusht imports cv2 only to resize its 512x512 render and draw a marker; where OpenCV is
+    absent (the GPU image), stand in PIL's bilinear resize so its baseline can still be measured."""
+    try:
+        import cv2  # noqa: F401
+
+        return "opencv"
+    except ImportError:
+        import sys
+        import types
+
+        from PIL import Image
+
+        mod = types.ModuleType("cv2")
+        mod.resize = lambda img, size: np.asarray(Image.fromarray(img).resize(size, Image.BILINEAR))
+        mod.drawMarker = lambda *a, **k: None
+        mod.MARKER_CROSS = 0
+        sys.modules["cv2"] = mod
+        return "PIL stand-in for cv2.resize"
+
+
 def gym_rate(steps: int) -> float:
+    print(f"gym-pusht resize: {_cv2_fallback()}")
     import gym_pusht  # noqa: F401
     import gymnasium as gym
 
