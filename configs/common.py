@@ -135,7 +135,9 @@ def model(**kw) -> mlc.ConfigDict:
 
 
 def data(**kw) -> mlc.ConfigDict:
-    """Window layout of the official sampler (PushT): horizon 32, frames every 4 steps."""
+    """Window layout of the official sampler (PushT): horizon 32, frames every 4 steps; where the
+    data lives (``path``: a dataset from ``data_pipelines.generate``, or ``sources``: a tuple of
+    ``(path, weight[, latent_cache_dir])`` mixed by weight) and the per-clip augmentation."""
     d = dict(
         horizon=32,
         pad_before=1,
@@ -145,9 +147,73 @@ def data(**kw) -> mlc.ConfigDict:
         n_obs_steps=16,
         n_action_steps=8,
         shift_action=True,
+        path="",
+        sources=(),
+        latent_cache="",
+        val_split="val",
+        val_latent_cache="",
+        augment=dict(enabled=True, crop=91, crop_p=0.5, blur_kernel=5, blur_sigma=(0.1, 2.0), blur_p=0.5),
     )
     d.update(kw)
     return mlc.ConfigDict(d)
+
+
+def train(**kw) -> mlc.ConfigDict:
+    """Trainer settings; optimizer and EMA defaults are the official ones (AdamW 1e-4, betas
+    (0.9, 0.95), wd 0.02, cosine with 1000 warmup steps; EMA power 0.75, max 0.9999)."""
+    d = dict(
+        batch_size=32,  # global
+        num_steps=100_000,
+        optim=dict(
+            lr=1e-4,
+            b1=0.9,
+            b2=0.95,
+            eps=1e-8,
+            weight_decay=0.02,
+            warmup_steps=1000,
+            total_steps=-1,  # -1: num_steps
+            schedule="cosine",
+            grad_clip=0.0,
+        ),
+        ema=dict(enabled=True, power=0.75, inv_gamma=1.0, min_value=0.0, max_value=0.9999, update_after_step=0),
+        grad_accum=1,
+        mesh=dict(data=-1, fsdp=1, num_devices=-1),  # num_devices: use the first N (-1: all)
+        shard_min_bytes=4 << 20,
+        shard_rules=(),  # ((regex, "replicate" | "fsdp" | (axis|None, ...)), ...)
+        nonfinite="raise",  # raise | skip
+        log_every=50,
+        ckpt_every=1000,
+        keep_last=2,
+        keep_every=0,
+        async_ckpt=True,
+        val_every=1000,
+        val_batches=2,
+        sample_every=0,
+        sample_count=4,
+        sample_iters=1,
+        eval_every=0,
+        eval_episodes=16,
+        eval_max_steps=300,
+        eval_action_steps="100",
+        init_from="",  # stage 2: a stage-1 workdir/checkpoint (EMA params, name+shape matching)
+        vae_checkpoint="",  # a uva-train-vae workdir/checkpoint (frozen VAE)
+        tensorboard=True,
+        wandb=dict(enabled=False, project="uva_jax", name=""),
+        progress=True,
+    )
+    d.update(kw)
+    return mlc.ConfigDict(d)
+
+
+def apply_stage(cfg: mlc.ConfigDict, stage: int) -> mlc.ConfigDict:
+    """The official two-stage recipe: 1 = video only (no action head, ``video`` mode); 2 = joint,
+    initialised from stage 1's EMA (set ``train.init_from``); 0 = single stage (all modes)."""
+    if stage == 1:
+        cfg.model.predict_action = False
+        cfg.model.modes = ("video",)
+    elif stage not in (0, 2):
+        raise ValueError(f"stage must be 0, 1 or 2, got {stage}")
+    return cfg
 
 
 def tiny_model(**kw) -> mlc.ConfigDict:
@@ -178,4 +244,5 @@ def experiment(name: str, task: str, arg: str | None, variants: dict, default: s
     cfg.seed = 42
     cfg.data = data(**data_kw)
     cfg.model = variants[variant]()
+    cfg.train = train()
     return cfg

@@ -1,7 +1,9 @@
 """UVA on PushT. Variants: ``paper`` (default; the official PushT model), ``small`` (one-GPU
 training run), ``tiny`` (CPU tests), ``pusht_m`` (multi-goal PushT, official model size).
 
-Usage: ``configs/uva_pusht.py:small`` plus dotted overrides, e.g. ``--config.model.trunk.width=384``.
+Arg: ``VARIANT[,stage=0|1|2]`` (stage 1 = video-only model, stage 2 = joint model initialised from
+stage 1's EMA via ``train.init_from``). Usage: ``configs/uva_pusht.py:small,stage=1`` plus dotted
+overrides, e.g. ``--config.model.trunk.width=384 --config.data.path=data/pusht``.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from configs import common
 
 
 def get_config(arg: str | None = None):
-    a = common.parse_arg(arg)
+    a = common.parse_arg(arg, stage=0)
     variant = a.variant or "paper"
     if variant not in ("paper", "small", "tiny", "pusht_m"):
         raise ValueError(f"uva_pusht: unknown variant {variant!r} (paper|small|tiny|pusht_m)")
@@ -34,4 +36,12 @@ def get_config(arg: str | None = None):
     else:
         cfg.model = common.tiny_model()
         cfg.data = common.data(horizon=8, pad_before=1, pad_after=1, frame_stride=2, frame_offset=1, n_obs_steps=4)
-    return cfg
+    cfg.train = common.train()
+    if variant == "small":
+        cfg.train.update(num_steps=30_000, ckpt_every=1000, sample_every=5000, eval_every=5000)
+    elif variant == "tiny":
+        cfg.train.update(
+            batch_size=8, num_steps=200, log_every=10, ckpt_every=50, val_every=50, val_batches=1, eval_episodes=4
+        )
+        cfg.train.optim.warmup_steps = 10
+    return common.apply_stage(cfg, a.stage)

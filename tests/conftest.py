@@ -12,6 +12,9 @@ if "xla_force_host_platform_device_count" not in _flags:
 if "xla_backend_optimization_level" not in _flags:
     _flags += " --xla_backend_optimization_level=0"  # halves CPU compile time of the tiny models
 os.environ["XLA_FLAGS"] = _flags.strip()
+# persistent XLA cache shared by the test workers and the subprocesses they start (resume tests)
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/uva_jax_test_xla_cache")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
 from pathlib import Path  # noqa: E402
 

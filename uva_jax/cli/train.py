@@ -1,0 +1,71 @@
+"""``uva-train --config configs/uva_pusht.py:small --workdir DIR [--config.x=y ...]``
+
+Trains (or resumes from the latest checkpoint in DIR) on a ``("data", "fsdp")`` mesh of all
+devices (``--config.train.mesh.fsdp=N`` for FSDP). Multi-host: pass ``--distributed`` (calls
+``jax.distributed.initialize()``, which reads the cluster from SLURM / TPU / env variables); every
+host runs the same command and reads its own shard of the data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+
+
+def parse(argv: Sequence[str] | None):
+    p = argparse.ArgumentParser(prog="uva-train", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--config", required=True, help="configs/FILE.py[:ARG]")
+    p.add_argument("--workdir", required=True)
+    p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first")
+    p.add_argument("--stop-at", type=int, default=None, help="stop at this step (checkpointed) before num_steps")
+    p.add_argument("--no-eval", action="store_true", help="no MJX rollout evaluation during training")
+    args, rest = p.parse_known_args(argv)
+    overrides = []
+    for r in rest:
+        if not r.startswith("--config."):
+            p.error(f"unknown argument {r!r} (overrides look like --config.train.batch_size=64)")
+        overrides.append(r)
+    return args, overrides
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args, overrides = parse(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    import jax
+
+    if args.distributed:
+        jax.distributed.initialize()
+
+    from uva_jax.configs_io import load_config, model_config
+    from uva_jax.models.uva import UVA
+    from uva_jax.training.trainer import train
+
+    cfg = load_config(args.config, overrides)
+    evaluators = []
+    t = cfg.train
+    rollouts = cfg.model.predict_action and cfg.task in ("pusht", "pusht_m")
+    if int(t.get("eval_every", 0)) and not args.no_eval and rollouts:
+        from uva_jax.evaluation.policies import rollout_evaluator
+
+        evaluators.append(
+            rollout_evaluator(
+                UVA(model_config(cfg)),
+                cfg.data,
+                task=cfg.task,
+                episodes=int(t.eval_episodes),
+                max_steps=int(t.eval_max_steps),
+                num_steps=t.get("eval_action_steps", None),
+                out_dir=f"{args.workdir}/eval",
+            )
+        )
+    summary = train(cfg, args.workdir, evaluators=evaluators, stop_at=args.stop_at)
+    if jax.process_index() == 0:
+        print(json.dumps(summary, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

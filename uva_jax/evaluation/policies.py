@@ -1,0 +1,99 @@
+"""Policies for the runner built from trained models, and the rollout evaluator the trainer calls.
+
+:func:`uva_policy` wraps ``UVA.sample_actions``: it picks the model's history frames out of the
+runner's observation history (the data config's ``frame_offset + k * frame_stride``, e.g. {3, 7,
+11, 15} of 16 for PushT, as the official ``process_data(eval=True)``), samples normalised actions in
+one jitted call and unnormalises them to env units.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import numpy as np
+
+from uva_jax.evaluation.runner import Policy, RunnerConfig, evaluate
+
+
+def history_indices(n_obs_steps: int, n_history: int, frame_stride: int, frame_offset: int) -> np.ndarray:
+    idx = frame_offset + frame_stride * np.arange(n_history)
+    if idx[-1] >= n_obs_steps:
+        raise ValueError(
+            f"history frames {idx.tolist()} do not fit in n_obs_steps={n_obs_steps} "
+            f"(frame_offset {frame_offset}, frame_stride {frame_stride})"
+        )
+    return idx
+
+
+def uva_policy(
+    model: Any,
+    action_normalizer: Any,
+    *,
+    n_obs_steps: int,
+    frame_stride: int,
+    frame_offset: int,
+    num_steps: int | str | None = None,
+) -> Policy:
+    """``(params, obs_history, key) -> actions (N, n_actions, 2)`` in env units."""
+    cfg = model.config
+    idx = history_indices(n_obs_steps, cfg.n_history, frame_stride, frame_offset)
+    sample = jax.jit(lambda p, f, k: model.sample_actions(p, {"history_frames": f}, k, num_steps=num_steps))
+
+    def policy(params, obs_history, key):
+        frames = np.asarray(obs_history["pixels"])[:, idx]
+        a = np.asarray(sample(params, frames, key))
+        return action_normalizer.unnormalize(a)
+
+    return policy
+
+
+def rollout_evaluator(
+    model: Any,
+    data_cfg: Mapping[str, Any],
+    *,
+    task: str = "pusht",
+    episodes: int = 16,
+    max_steps: int = 300,
+    num_steps: int | str | None = None,
+    out_dir: str | None = None,
+    seed_start: int = 100000,
+):
+    """A trainer evaluator: MJX rollouts on ``episodes`` fixed seeds (Diffusion Policy's legacy
+    sampler from ``seed_start``) -> ``{"mean_score", "success_rate"}``."""
+    from uva_jax.envs import samplers
+    from uva_jax.envs.pusht import make_pusht
+    from uva_jax.evaluation.backends import MJXBackend
+
+    seeds = list(range(seed_start, seed_start + episodes))
+    init = samplers.states_for_seeds(seeds)
+    goals = None
+    if task == "pusht_m":
+        keys = jax.random.split(jax.random.key(seed_start), episodes)
+        goals = np.asarray(jax.vmap(samplers.random_goal)(keys))
+    backend = MJXBackend(make_pusht(task))
+    rc = RunnerConfig(
+        n_obs_steps=int(data_cfg["n_obs_steps"]),
+        n_action_steps=int(data_cfg["n_action_steps"]),
+        max_steps=max_steps,
+        n_video=2 if out_dir else 0,
+        progress=False,
+    )
+
+    def run(step: int, params: Any, normalizers: Mapping[str, Any]) -> dict[str, float]:
+        pol = uva_policy(
+            model,
+            normalizers["action"],
+            n_obs_steps=rc.n_obs_steps,
+            frame_stride=int(data_cfg["frame_stride"]),
+            frame_offset=int(data_cfg["frame_offset"]),
+            num_steps=num_steps,
+        )
+        res = evaluate(backend, pol, params, init, jax.random.key(step), seeds=seeds, goals=goals, config=rc)
+        if out_dir:
+            res.write(f"{out_dir}/step_{step:08d}")
+        s = res.summary()
+        return {"mean_score": s["mean_score"], "success_rate": s["success_rate"]}
+
+    return run

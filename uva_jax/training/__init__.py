@@ -1,0 +1,1 @@
+"""Training: optimizer, EMA, sharded train step, checkpoints, trainer loops."""

@@ -1,0 +1,142 @@
+"""Training inputs from a config: dataset(s) on disk -> grain iterator of host-local numpy batches,
+the normalizers (fitted on the train split, saved with checkpoints), and a fixed validation set."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import numpy as np
+
+from uva_jax.config import UVAConfig
+from uva_jax.data.episodes import DataError
+from uva_jax.data.latent_cache import CachedEpisodes, LatentCache
+from uva_jax.data.loader import LoaderConfig, WindowSource, make_loader
+from uva_jax.data.storage import open_dataset
+from uva_jax.data.transforms import AugmentConfig, MinMaxNormalizer
+from uva_jax.data.windows import WindowSpec
+
+HOST_ONLY_KEYS = ("episode_index", "window_start")  # kept on the host for error messages
+
+
+def normalizers_from_stats(stats: Mapping[str, Any]) -> dict[str, MinMaxNormalizer]:
+    out = {}
+    if "actions" in stats:
+        out["action"] = MinMaxNormalizer.from_min_max(stats["actions"]["min"], stats["actions"]["max"])
+    if "agent_pos" in stats:
+        out["agent_pos"] = MinMaxNormalizer.from_min_max(stats["agent_pos"]["min"], stats["agent_pos"]["max"])
+    return out
+
+
+def normalizers_to_json(norms: Mapping[str, MinMaxNormalizer]) -> dict[str, Any]:
+    return {k: v.to_dict() for k, v in norms.items()}
+
+
+def normalizers_from_json(d: Mapping[str, Any]) -> dict[str, MinMaxNormalizer]:
+    return {k: MinMaxNormalizer.from_dict(v) for k, v in d.items()}
+
+
+def _sources(data_cfg: Any) -> list[tuple[str, float, str]]:
+    """[(path, weight, latent_cache_dir)] from ``data.sources`` or the single ``data.path``."""
+    srcs = [tuple(s) for s in data_cfg.get("sources", ())]
+    if not srcs:
+        if not data_cfg.get("path"):
+            raise ValueError("config: set data.path (a dataset directory from data_pipelines.generate) or data.sources")
+        srcs = [(data_cfg.path, 1.0, data_cfg.get("latent_cache", ""))]
+    out = []
+    for s in srcs:
+        path, weight = str(s[0]), float(s[1]) if len(s) > 1 else 1.0
+        cache = str(s[2]) if len(s) > 2 else ""
+        out.append((path, weight, cache))
+    return out
+
+
+def augment_config(data_cfg: Any) -> AugmentConfig | None:
+    a = data_cfg.get("augment", None)
+    if a is None or not a.get("enabled", True):
+        return None
+    names = {f.name for f in dataclasses.fields(AugmentConfig)}
+    return AugmentConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in a.items() if k in names})
+
+
+@dataclasses.dataclass
+class Inputs:
+    loader: Any  # grain IterDataset (iter() -> checkpointable iterator)
+    normalizers: dict[str, MinMaxNormalizer]
+    val_sources: list[WindowSource]
+    spec: WindowSpec
+    local_batch: int
+
+
+def build_inputs(cfg: Any, model_cfg: UVAConfig, *, global_batch: int, seed: int) -> Inputs:
+    spec = WindowSpec.from_configs(cfg.data, model_cfg)
+    srcs = _sources(cfg.data)
+    first = open_dataset(srcs[0][0], "train")
+    norms = normalizers_from_stats(first.norm_stats)
+    if "action" not in norms and model_cfg.predict_action:
+        raise DataError(
+            "dataset has no action statistics but the model predicts actions", source=srcs[0][0], field="actions"
+        )
+    train_sources, val_sources, weights = [], [], []
+    for path, weight, cache in srcs:
+        eps = first if path == srcs[0][0] else open_dataset(path, "train")
+        if cache:
+            eps = CachedEpisodes(eps, LatentCache(cache), seed=seed)
+        train_sources.append(WindowSource(eps, spec, norms, act_dim=model_cfg.act_dim))
+        weights.append(weight)
+        try:
+            val = open_dataset(path, cfg.data.get("val_split", "val"))
+            if len(val):
+                if cache and cfg.data.get("val_latent_cache", ""):
+                    val = CachedEpisodes(val, LatentCache(cfg.data.val_latent_cache), seed=seed)
+                val_sources.append(WindowSource(val, spec, norms, act_dim=model_cfg.act_dim))
+        except DataError:
+            pass
+    n_proc = jax.process_count()
+    if global_batch % n_proc:
+        raise ValueError(f"train.batch_size={global_batch} is not divisible by the {n_proc} processes")
+    local = global_batch // n_proc
+    lcfg = LoaderConfig(
+        batch_size=local,
+        seed=seed,
+        shuffle=True,
+        augment=augment_config(cfg.data),
+        shard_index=jax.process_index(),
+        shard_count=n_proc,
+        act_dim=model_cfg.act_dim,
+    )
+    loader = make_loader(train_sources, lcfg, weights if len(train_sources) > 1 else None)
+    return Inputs(loader, norms, val_sources, spec, local)
+
+
+def val_batches(sources: list[WindowSource], batch: int, n_batches: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """A fixed set of validation batches (same windows every evaluation)."""
+    if not sources:
+        return []
+    src = sources[0]
+    rng = np.random.default_rng(seed)
+    n = min(len(src), batch * n_batches)
+    idx = rng.choice(len(src), n, replace=False) if n < len(src) else np.arange(len(src))
+    out = []
+    for i in range(0, n - batch + 1, batch):
+        ws = [src[int(j)] for j in idx[i : i + batch]]
+        out.append({k: np.stack([w[k] for w in ws]) for k in ws[0]})
+    return out
+
+
+def device_batch(batch: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Split a host batch into model inputs and host-only bookkeeping (episode/window indices)."""
+    model_in, host = {}, {}
+    for k, v in batch.items():
+        v = np.asarray(v)
+        if k in HOST_ONLY_KEYS or v.dtype.kind in "OUS":
+            host[k] = v
+        elif v.dtype == np.int64:
+            model_in[k] = v.astype(np.int32)
+        elif v.dtype == np.float64:
+            model_in[k] = v.astype(np.float32)
+        else:
+            model_in[k] = v
+    return model_in, host

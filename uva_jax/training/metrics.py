@@ -1,0 +1,98 @@
+"""Metric writers (process 0 only): JSONL always, TensorBoard when ``tensorboardX`` is installed,
+wandb when enabled in config (off by default). Plus the MFU helper."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+
+log = logging.getLogger("uva_jax.training")
+
+# dense bf16 peak FLOP/s per chip (no sparsity); fp32 work is counted against the same peak
+PEAK_FLOPS = {
+    "H100": 989e12,
+    "H200": 989e12,
+    "A100": 312e12,
+    "TPU v4": 275e12,
+    "TPU v5 lite": 197e12,
+    "TPU v5p": 459e12,
+    "TPU v6 lite": 918e12,
+}
+
+
+def peak_flops(device: Any | None = None) -> float | None:
+    kind = getattr(device or jax.devices()[0], "device_kind", "")
+    for name, flops in PEAK_FLOPS.items():
+        if name.lower() in kind.lower():
+            return flops
+    return None
+
+
+def step_flops(compiled: Any) -> float | None:
+    """FLOPs of one compiled step from XLA's cost analysis (None where unavailable)."""
+    try:
+        cost = compiled.cost_analysis()
+        if isinstance(cost, list | tuple):
+            cost = cost[0]
+        f = float(cost.get("flops", 0.0))
+        return f if f > 0 else None
+    except Exception:  # noqa: BLE001 - backend without cost analysis
+        return None
+
+
+class MetricWriter:
+    def __init__(self, workdir: str | Path, *, tensorboard: bool = True, wandb: dict | None = None):
+        self.active = jax.process_index() == 0
+        self.dir = Path(workdir)
+        self._jsonl = None
+        self._tb = None
+        self._wandb = None
+        if not self.active:
+            return
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self._jsonl = open(self.dir / "metrics.jsonl", "a", buffering=1)  # noqa: SIM115
+        if tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+
+                self._tb = SummaryWriter(str(self.dir / "tb"))
+            except ImportError:
+                log.info("tensorboardX not installed: TensorBoard metrics off")
+        if wandb and wandb.get("enabled"):
+            import wandb as wb  # optional dependency
+
+            name = wandb.get("name") or None
+            self._wandb = wb.init(project=wandb.get("project", "uva_jax"), name=name, dir=str(self.dir), resume="allow")
+
+    def write(self, step: int, metrics: dict[str, Any], prefix: str = "train") -> None:
+        if not self.active:
+            return
+        clean = {}
+        for k, v in metrics.items():
+            try:
+                fv = float(v)
+            except (TypeError, ValueError):
+                continue
+            clean[k] = fv if math.isfinite(fv) else str(fv)
+        rec = {"step": int(step), "split": prefix, "time": round(time.time(), 3), **clean}
+        self._jsonl.write(json.dumps(rec) + "\n")
+        if self._tb is not None:
+            for k, v in clean.items():
+                if isinstance(v, float):
+                    self._tb.add_scalar(f"{prefix}/{k}", v, int(step))
+        if self._wandb is not None:
+            self._wandb.log({f"{prefix}/{k}": v for k, v in clean.items()}, step=int(step))
+
+    def close(self) -> None:
+        if self._jsonl is not None:
+            self._jsonl.close()
+        if self._tb is not None:
+            self._tb.close()
+        if self._wandb is not None:
+            self._wandb.finish()

@@ -1,0 +1,348 @@
+"""The UVA training loop: sharded jitted steps over a ``("data", "fsdp")`` mesh, orbax checkpoints
+with the data-iterator state (exact resume), metrics, validation, sample videos and pluggable
+evaluators (e.g. MJX rollouts, wired by the CLI).
+
+    summary = train(cfg, workdir)      # cfg: a loaded experiment ConfigDict (configs/uva_*.py)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import signal
+import time
+from collections import defaultdict
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from uva_jax.config import TASK_MODES
+from uva_jax.configs_io import model_config
+from uva_jax.models.uva import UVA
+from uva_jax.training import checkpoints, init_from, inputs, sharding
+from uva_jax.training.metrics import MetricWriter, peak_flops, step_flops
+from uva_jax.training.optim import EMAConfig, OptimConfig, lr_schedule, make_optimizer
+from uva_jax.training.train_step import TrainState, init_state, make_train_step
+
+log = logging.getLogger("uva_jax.training")
+
+Evaluator = Callable[[int, Any, Mapping[str, Any]], Mapping[str, float]]
+
+
+class NonFiniteError(FloatingPointError):
+    pass
+
+
+def optim_config(cfg: Any) -> OptimConfig:
+    d = dict(cfg.train.optim)
+    if int(d.get("total_steps", -1)) <= 0:
+        d["total_steps"] = int(cfg.train.num_steps)
+    return OptimConfig.from_dict(d)
+
+
+def ema_config(cfg: Any) -> EMAConfig | None:
+    e = cfg.train.get("ema", None)
+    if e is None or not e.get("enabled", True):
+        return None
+    return EMAConfig.from_dict(e)
+
+
+def shard_rules(cfg: Any) -> list[tuple[str, Any]]:
+    return [(str(r[0]), r[1] if isinstance(r[1], str) else tuple(r[1])) for r in cfg.train.get("shard_rules", ())]
+
+
+class Setup:
+    """Everything the loop needs, built from a config (also used by benchmarks and tests)."""
+
+    def __init__(self, cfg: Any, mesh: jax.sharding.Mesh | None = None):
+        self.cfg = cfg
+        t = cfg.train
+        self.model_cfg = model_config(cfg)
+        self.model = UVA(self.model_cfg)
+        if mesh is None:
+            n = int(t.mesh.get("num_devices", -1))
+            devices = jax.devices() if n == -1 else jax.devices()[:n]
+            mesh = sharding.make_mesh(int(t.mesh.data), int(t.mesh.fsdp), devices=devices)
+        self.mesh = mesh
+        self.optim = optim_config(cfg)
+        self.tx = make_optimizer(self.optim)
+        self.ema = ema_config(cfg)
+        self.abstract = jax.eval_shape(lambda k: init_state(self.model, self.tx, k), jax.random.key(0))
+        rules = shard_rules(cfg)
+        min_bytes = int(t.get("shard_min_bytes", 4 << 20))
+        self.state_sharding = sharding.tree_shardings(self.abstract, self.mesh, min_bytes=min_bytes, overrides=rules)
+        self.batch_sharding = sharding.batch_sharding(self.mesh)
+        self.repl = sharding.replicated(self.mesh)
+        accum = int(t.get("grad_accum", 1))
+        micro = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec(None, sharding.DATA_AXES))
+        self.step_fn = make_train_step(
+            self.model,
+            self.tx,
+            self.ema,
+            grad_accum=accum,
+            skip_nonfinite=t.get("nonfinite", "raise") == "skip",
+            lr_fn=lr_schedule(self.optim),
+            batch_constraint=micro,
+        )
+        self.jit_step = jax.jit(
+            self.step_fn,
+            in_shardings=(self.state_sharding, self.batch_sharding),
+            out_shardings=(self.state_sharding, self.repl),
+            donate_argnums=(0,),
+        )
+
+    def abstract_state(self) -> TrainState:
+        return jax.tree.map(
+            lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), self.abstract, self.state_sharding
+        )
+
+    def init(self, key: jax.Array) -> TrainState:
+        return jax.jit(lambda k: init_state(self.model, self.tx, k), out_shardings=self.state_sharding)(key)
+
+
+def _apply_inits(setup: Setup, state: TrainState) -> TrainState:
+    t = setup.cfg.train
+    if t.get("init_from", ""):
+        src = checkpoints.restore_params(t.init_from)
+        params, rep = init_from.merge_matching(state.params, src)
+        log.warning("init_from %s: %s", t.init_from, init_from.summarize(rep))
+        state = state.replace(params=params, ema=jax.tree.map(jnp.copy, params))
+        if "vae" in src and not t.get("vae_checkpoint", ""):
+            frozen, _ = init_from.merge_matching(state.frozen, {"vae": src["vae"]})
+            state = state.replace(frozen=frozen)
+    if t.get("vae_checkpoint", ""):
+        vae = checkpoints.restore_params(t.vae_checkpoint)
+        vae = vae.get("vae", vae) if isinstance(vae, dict) else vae
+        frozen, rep = init_from.merge_matching(state.frozen, {"vae": vae})
+        if rep["missing"] or rep["shape_mismatch"]:
+            raise ValueError(
+                f"vae_checkpoint {t.vae_checkpoint}: does not match the configured VAE "
+                f"(missing {rep['missing'][:3]}, shape mismatch {rep['shape_mismatch'][:3]})"
+            )
+        state = state.replace(frozen=frozen)
+        log.warning("vae_checkpoint %s: %d arrays loaded (frozen)", t.vae_checkpoint, len(rep["copied"]))
+    return state
+
+
+def _mode_name(i: int) -> str:
+    return TASK_MODES[i] if 0 <= i < len(TASK_MODES) else "mixed"
+
+
+class _Preempt:
+    def __init__(self):
+        self.flag = False
+        self._old = None
+
+    def __enter__(self):
+        try:
+            self._old = signal.signal(signal.SIGTERM, self._handle)
+        except ValueError:  # not the main thread
+            self._old = None
+        return self
+
+    def _handle(self, *_):
+        self.flag = True
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+
+
+def _write_samples(setup: Setup, params: Any, batch: Mapping[str, np.ndarray], step: int, out: Path, key) -> None:
+    import imageio.v2 as imageio
+
+    t = setup.cfg.train
+    model = setup.model
+    n = min(int(t.get("sample_count", 4)), len(batch["history_frames"]))
+    obs = {k: jnp.asarray(v[:n]) for k, v in batch.items() if k in ("history_frames", "text", "proprio")}
+    gen = jax.jit(lambda p, o, k: model.generate_video(p, o, k, num_iters=int(t.get("sample_iters", 1))))
+    video = gen(params, obs, key)
+    frames = video["frames"] if isinstance(video, dict) else video
+    real = np.asarray(batch["future_frames"][:n], np.float32)
+    if real.max() > 1.5:
+        real = real / 255.0
+    fake = np.asarray(jax.image.resize(frames, real.shape, "linear")).clip(0, 1)
+    strip = np.concatenate([np.concatenate(list(real), axis=2), np.concatenate(list(fake), axis=2)], axis=1)
+    out.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(out / f"step_{step:08d}.gif", [(f * 255).astype(np.uint8) for f in strip], duration=0.4, loop=0)
+
+
+def train(
+    cfg: Any,
+    workdir: str | Path,
+    *,
+    evaluators: Sequence[Evaluator] = (),
+    mesh: jax.sharding.Mesh | None = None,
+    stop_at: int | None = None,
+) -> dict[str, Any]:
+    """Train (or resume) to ``cfg.train.num_steps``; ``stop_at`` ends earlier (tests). Returns a
+    summary dict (final step, last metrics, wall time)."""
+    wd = Path(workdir)
+    wd.mkdir(parents=True, exist_ok=True)
+    t = cfg.train
+    setup = Setup(cfg, mesh)
+    model_cfg = setup.model_cfg
+    seed = int(cfg.get("seed", 0))
+    data = inputs.build_inputs(cfg, model_cfg, global_batch=int(t.batch_size), seed=seed)
+    it = iter(data.loader)
+    meta = {
+        "config": json.loads(cfg.to_json_best_effort()),
+        "normalizers": inputs.normalizers_to_json(data.normalizers),
+        "model": dataclasses.asdict(model_cfg),
+    }
+    if jax.process_index() == 0:
+        (wd / "config.json").write_text(cfg.to_json_best_effort(indent=2))
+        (wd / "normalizers.json").write_text(json.dumps(meta["normalizers"], indent=1))
+
+    ckpt = checkpoints.CheckpointManager(
+        wd / "checkpoints",
+        save_every=int(t.ckpt_every),
+        keep_last=int(t.get("keep_last", 2)),
+        keep_every=int(t.get("keep_every", 0)) or None,
+        async_save=bool(t.get("async_ckpt", True)),
+    )
+    with jax.set_mesh(setup.mesh):
+        if ckpt.latest_step() is not None:
+            restored = ckpt.restore(state=setup.abstract_state(), data_iter=it)
+            state = restored.state
+            log.warning("resumed from step %d (%s)", restored.step, wd / "checkpoints")
+        else:
+            state = _apply_inits(setup, setup.init(jax.random.key(seed)))
+        summary = _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at)
+    ckpt.close()
+    return summary
+
+
+def _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at) -> dict[str, Any]:
+    t = setup.cfg.train
+    total = int(t.num_steps) if stop_at is None else min(int(stop_at), int(t.num_steps))
+    start = int(jax.device_get(state.step))
+    writer = MetricWriter(wd, tensorboard=bool(t.get("tensorboard", True)), wandb=t.get("wandb", None))
+    log_every = max(1, int(t.get("log_every", 50)))
+    val = inputs.val_batches(data.val_sources, data.local_batch, int(t.get("val_batches", 2)), seed=1)
+    raise_nonfinite = t.get("nonfinite", "raise") == "raise"
+    compiled = None
+    flops = None
+    peak = peak_flops()
+    n_dev = setup.mesh.size
+    acc: dict[str, list[float]] = defaultdict(list)
+    pending: tuple[int, Any, dict] | None = None  # (step, device metrics, host meta) of the last step
+    t_window, n_window = time.perf_counter(), 0
+    last: dict[str, float] = {}
+
+    def check(p):
+        step_i, m_dev, host = p
+        m = {k: np.asarray(v) for k, v in jax.device_get(m_dev).items()}
+        if not bool(m["finite"]):
+            mode = _mode_name(int(m.get("mode", -1)))
+            where = {k: v.tolist() for k, v in host.items()}
+            msg = (
+                f"non-finite loss or gradient at step {step_i} (mode {mode}, loss {float(m['loss'])}, "
+                f"grad_norm {float(m['grad_norm'])}); batch windows (episode_index, window_start): {where}"
+            )
+            if raise_nonfinite:
+                raise NonFiniteError(msg)
+            log.warning("skipped: %s", msg)
+        mode = _mode_name(int(m.get("mode", -1)))
+        for k, v in m.items():
+            if k not in ("mode", "finite"):
+                acc[k].append(float(v))
+        acc[f"loss/{mode}"].append(float(m["loss"]))
+
+    pbar = None
+    if t.get("progress", True) and jax.process_index() == 0:
+        from tqdm import tqdm
+
+        pbar = tqdm(total=total, initial=start, desc="train", dynamic_ncols=True)
+    step = start
+    with _Preempt() as pre:
+        while step < total:
+            batch_np = next(it)
+            model_in, host = inputs.device_batch(batch_np)
+            gb = sharding.global_batch(model_in, setup.mesh)
+            with jax.profiler.StepTraceAnnotation("train", step_num=step):
+                if compiled is None:
+                    compiled = setup.jit_step.lower(state, gb).compile()
+                    flops = step_flops(compiled)
+                state, m = compiled(state, gb)
+            if pending is not None:
+                check(pending)
+            pending = (step, m, host)
+            step += 1
+            n_window += 1
+            if pbar is not None:
+                pbar.update(1)
+            if step % log_every == 0 or step == total:
+                check(pending)
+                pending = None
+                jax.block_until_ready(state.step)
+                dt = time.perf_counter() - t_window
+                rec = {k: float(np.mean(v)) for k, v in acc.items()}
+                rec["steps_per_s"] = n_window / dt
+                rec["samples_per_s"] = n_window * int(t.batch_size) / dt
+                if flops and peak:
+                    rec["mfu"] = flops * rec["steps_per_s"] / (peak * n_dev)
+                rec["skipped_total"] = float(jax.device_get(state.skipped))
+                writer.write(step, rec)
+                last = rec
+                if pbar is not None:
+                    pbar.set_postfix(loss=f"{rec.get('loss', float('nan')):.4f}")
+                acc.clear()
+                t_window, n_window = time.perf_counter(), 0
+            val_every = int(t.get("val_every", 0))
+            if val and val_every and step % val_every == 0:
+                writer.write(step, _validate(setup, state, val), prefix="val")
+            se = int(t.get("sample_every", 0))
+            if val and se and step % se == 0 and "history_frames" in val[0]:
+                _write_samples(setup, state.full_params(), val[0], step, wd / "samples", jax.random.key(step))
+            ee = int(t.get("eval_every", 0))
+            if evaluators and ee and step % ee == 0:
+                for ev in evaluators:
+                    writer.write(step, dict(ev(step, state.full_params(), data.normalizers)), prefix="eval")
+            if ckpt.should_save(step) or step == total or pre.flag:
+                if pending is not None:
+                    check(pending)
+                    pending = None
+                ckpt.save(step, state=state, params=state.full_params(), data_iter=it, meta=meta, force=True)
+            if pre.flag:
+                log.warning("SIGTERM: saved step %d, exiting", step)
+                break
+    if pending is not None:
+        check(pending)
+    if pbar is not None:
+        pbar.close()
+    ckpt.wait()
+    writer.close()
+    return {"step": step, "metrics": last, "workdir": str(wd)}
+
+
+def _validate(setup: Setup, state: TrainState, val: list[dict[str, np.ndarray]]) -> dict[str, float]:
+    """Mean loss per mode on the fixed validation batches (EMA params, no dropout, fixed keys)."""
+    model = setup.model
+    out: dict[str, float] = {}
+    fns = getattr(setup, "_val_fns", None)
+    if fns is None:
+        fns = {
+            m: jax.jit(lambda p, b, k, m=m: model.compute_loss(p, b, k, mode=m, train=False)[1])
+            for m in setup.model_cfg.modes
+        }
+        setup._val_fns = fns
+    params = state.full_params()
+    for m, fn in fns.items():
+        vals = []
+        for i, b in enumerate(val):
+            model_in, _ = inputs.device_batch(b)
+            vals.append(float(fn(params, model_in, jax.random.key(i))["loss"]))
+        out[f"loss/{m}"] = float(np.mean(vals))
+    out["loss"] = float(np.mean([v for k, v in out.items()]))
+    return out
+
+
+def steps_per_epoch(n_windows: int, batch: int) -> int:
+    return max(1, math.floor(n_windows / batch))
