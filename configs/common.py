@@ -129,6 +129,7 @@ def model(**kw) -> mlc.ConfigDict:
         cfg_schedule="linear",
         action_cfg=1.0,
         compute_dtype="float32",
+        vae_dtype="float32",
     )
     d.update(kw)
     return mlc.ConfigDict(d)

@@ -11,7 +11,9 @@ py=$(.ci/find_python.sh)
 pkgs=(ml_collections absl-py PyYAML tqdm pytest pluggy iniconfig pytest-xdist execnet packaging
   # simulation (uva_jax.envs) and the gym-pusht reference (its cv2 is not carried: 58 MB)
   mujoco mujoco-core mujoco-mjx brax jaxopt trimesh glfw etils
-  gymnasium farama-notifications cloudpickle gym-pusht pymunk pygame shapely cffi pycparser)
+  gymnasium farama-notifications cloudpickle gym-pusht pymunk pygame shapely cffi pycparser
+  # data loading / checkpointed iterators (uva_jax.data, uva_jax.training); protobuf is in the image
+  grain array_record portpicker)
 args=()
 for p in "${pkgs[@]}"; do
   pin=$(grep -i -E "^${p//-/[-_]}==" constraints.txt || true)

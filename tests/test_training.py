@@ -277,3 +277,36 @@ def test_resume_on_another_mesh(tiny_dataset, tmp_path):
     cfg2 = tiny_cfg(tiny_dataset, num_steps=4, log_every=1, ckpt_every=2)
     out = train(cfg2, tmp_path / "wd", mesh=sharding.make_mesh(1, 1, jax.devices()[:1]))
     assert out["step"] == 4 and np.isfinite(out["metrics"]["loss"])
+
+
+def test_bf16_vae_close_to_fp32_and_policy_adapter():
+    """``vae_dtype=bfloat16`` moments match fp32 closely; the runner policy picks the configured
+    history frames and returns env-unit actions."""
+    from conftest import tiny_model_config
+
+    from uva_jax.data.transforms import MinMaxNormalizer
+    from uva_jax.evaluation.policies import history_indices, uva_policy
+    from uva_jax.models.uva import UVA
+
+    m32 = UVA(tiny_model_config())
+    m16 = UVA(tiny_model_config(vae_dtype="bfloat16"))
+    params = m32.init(jax.random.key(0))
+    frames = jax.random.uniform(jax.random.key(1), (2, 2, 32, 32, 3))
+    a, b = m32.encode_frames(params, frames), m16.encode_frames(params, frames)
+    assert b.dtype == jnp.float32
+    rel = float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a))
+    assert rel < 3e-2, rel
+
+    assert history_indices(16, 4, 4, 3).tolist() == [3, 7, 11, 15]  # official eval frames
+    with pytest.raises(ValueError, match="n_obs_steps"):
+        history_indices(8, 4, 4, 3)
+    norm = MinMaxNormalizer.from_min_max([0.0, 0.0], [512.0, 512.0])
+    pol = uva_policy(m32, norm, n_obs_steps=4, frame_stride=2, frame_offset=1)
+    pix = np.random.default_rng(0).integers(0, 256, (3, 4, 32, 32, 3), dtype=np.uint8)
+    act = pol(params, {"pixels": pix}, jax.random.key(2))
+    assert act.shape == (3, m32.config.n_actions, 2)
+    assert np.all((act >= -1) & (act <= 513))  # clipped diffusion output [-1, 1] -> [0, 512] px
+    # only frames 1 and 3 are seen: changing frames 0 and 2 does not change the actions
+    pix2 = pix.copy()
+    pix2[:, [0, 2]] = 0
+    np.testing.assert_array_equal(act, pol(params, {"pixels": pix2}, jax.random.key(2)))

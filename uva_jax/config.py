@@ -136,6 +136,7 @@ class UVAConfig:
     action_cfg: float = 1.0
     # Numerics.
     compute_dtype: str = "float32"  # "bfloat16" for mixed precision (params stay float32)
+    vae_dtype: str = "float32"  # VAE encode/decode compute dtype (official fp16 autocast covers the VAE too)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "modes", tuple(canonical_mode(m) for m in self.modes))
@@ -220,6 +221,8 @@ class UVAConfig:
                 err("modes", f"{bad} need a video head but predict_video=False")
         if self.compute_dtype not in ("float32", "bfloat16", "float16"):
             err("compute_dtype", f"unsupported {self.compute_dtype!r}")
+        if self.vae_dtype not in ("float32", "bfloat16", "float16"):
+            err("vae_dtype", f"unsupported {self.vae_dtype!r}")
         if self.cfg_schedule not in ("linear", "constant"):
             err("cfg_schedule", f"unsupported {self.cfg_schedule!r}")
 

@@ -106,6 +106,12 @@ class UVA:
             params = {k: (v if k == "vae" else _floating_cast(v, dt)) for k, v in params.items()}
         return nnx.merge(self.graphdef, params)
 
+    def _vae(self, params: Params) -> tuple[Any, Any]:
+        """The VAE module in its compute dtype (``config.vae_dtype``; params cast, not stored)."""
+        dt = jnp.dtype(self.config.vae_dtype)
+        vp = params["vae"] if dt == jnp.float32 else _floating_cast(params["vae"], dt)
+        return nnx.merge(self.graphdef, {**params, "vae": vp}).vae, dt
+
     def sample_diffusion(self, head: str, steps: str) -> gd.Diffusion:
         """The respaced sampling process of ``head`` ("video" | "action"), cached per step spec."""
         if (head, steps) not in self._sample_cache:
@@ -121,9 +127,9 @@ class UVA:
             raise ValueError(f"frames must be (B, T, H, W, {cfg.vae.in_channels}), got {frames.shape}")
         b, t = frames.shape[:2]
         x = resize_bilinear(to_model_range(frames.reshape((b * t,) + frames.shape[2:])), cfg.vae.resolution)
-        vae = nnx.merge(self.graphdef, params).vae
-        mean, logvar = vae.moments(x)
-        m = jax.lax.stop_gradient(jnp.concatenate([mean, logvar], axis=-1))
+        vae, dt = self._vae(params)
+        mean, logvar = vae.moments(x.astype(dt))
+        m = jax.lax.stop_gradient(jnp.concatenate([mean, logvar], axis=-1).astype(jnp.float32))
         return m.reshape((b, t) + m.shape[1:])
 
     def latents_from_moments(self, moments: Array, key: Array | None) -> Array:
@@ -162,9 +168,9 @@ class UVA:
     def decode_latents(self, params: Params, latents: Array) -> Array:
         """Scaled latents (B, T, h, w, z) -> frames in [0, 1] at the VAE resolution."""
         b, t = latents.shape[:2]
-        vae = nnx.merge(self.graphdef, params).vae
-        img = vae.decode(latents.reshape((b * t,) + latents.shape[2:]) / self.config.vae.scale_factor)
-        return to_unit_range(img).reshape((b, t) + img.shape[1:])
+        vae, dt = self._vae(params)
+        img = vae.decode((latents.reshape((b * t,) + latents.shape[2:]) / self.config.vae.scale_factor).astype(dt))
+        return to_unit_range(img.astype(jnp.float32)).reshape((b, t) + img.shape[1:])
 
     # ---- shared forward pieces ---------------------------------------------------------------
     def _trunk_inputs(self, data: Mapping[str, Array], future: Array, history: Array, **kw: Any) -> TrunkInputs:

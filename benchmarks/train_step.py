@@ -1,0 +1,114 @@
+"""Train-step time and samples/s of the jitted, sharded UVA step (all local devices, data
+parallel), from frames (VAE encoding in the step) and from latent-cache moments (no encoder).
+
+    python benchmarks/train_step.py [--configs paper,small] [--batch 32] [--steps 10]
+        [--dtypes float32,bfloat16] [--inputs frames,latents] [--json OUT]
+
+Random weights and synthetic inputs of the config's shapes; one mode per step drawn as in training
+(all five for PushT). MFU = XLA's FLOP count of the compiled step / step time / the card's dense
+bf16 peak (989 TFLOP/s for H100/H200), for every dtype.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+from uva_jax.configs_io import load_config
+from uva_jax.training import sharding
+from uva_jax.training.metrics import peak_flops, step_flops
+from uva_jax.training.trainer import Setup
+
+
+def synthetic_batch(model_cfg, b: int, inputs: str, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    h = model_cfg.image_size
+    out = {"actions": rng.uniform(-1, 1, (b, model_cfg.n_actions, model_cfg.act_dim)).astype(np.float32)}
+    if inputs == "frames":
+        out["history_frames"] = rng.integers(0, 256, (b, model_cfg.n_history, h, h, 3), dtype=np.uint8)
+        out["future_frames"] = rng.integers(0, 256, (b, model_cfg.n_future, h, h, 3), dtype=np.uint8)
+    else:
+        g, z = model_cfg.vae.latent_size, model_cfg.vae.z_channels
+        for name, t in (("history_moments", model_cfg.n_history), ("future_moments", model_cfg.n_future)):
+            mean = rng.normal(size=(b, t, g, g, z)).astype(np.float32) * 4
+            out[name] = np.concatenate([mean, np.full_like(mean, -4.0)], -1).astype(np.float16)
+    return out
+
+
+def bench(config: str, batch: int, steps: int, dtype: str, inputs: str) -> dict:
+    cfg = load_config(f"configs/uva_pusht.py:{config}")
+    cfg.model.compute_dtype = dtype
+    cfg.model.vae_dtype = dtype
+    cfg.train.batch_size = batch
+    s = Setup(cfg)
+    gb = sharding.global_batch(synthetic_batch(s.model_cfg, batch, inputs), s.mesh)
+    with jax.set_mesh(s.mesh):
+        state = s.init(jax.random.key(0))
+        t0 = time.perf_counter()
+        compiled = s.jit_step.lower(state, gb).compile()
+        compile_s = time.perf_counter() - t0
+        flops = step_flops(compiled)
+        for _ in range(3):  # warm-up (all mode branches exist in one program)
+            state, m = compiled(state, gb)
+        jax.block_until_ready(m)
+        times = []
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            state, m = compiled(state, gb)
+            jax.block_until_ready(m["loss"])
+            times.append(time.perf_counter() - t0)
+    med = float(np.median(times))
+    peak = peak_flops()
+    return {
+        "config": config,
+        "dtype": dtype,
+        "inputs": inputs,
+        "batch": batch,
+        "step_ms": med * 1e3,
+        "p90_ms": float(np.percentile(times, 90)) * 1e3,
+        "samples_per_s": batch / med,
+        "tflops_per_step": (flops or 0) / 1e12,
+        "mfu": (flops / med / (peak * s.mesh.size)) if (flops and peak) else None,
+        "compile_s": compile_s,
+        "devices": s.mesh.size,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--configs", default="paper,small")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--dtypes", default="float32,bfloat16")
+    p.add_argument("--inputs", default="frames,latents")
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()} | jax {jax.__version__}")
+    rows = []
+    hdr = f"{'config':<7}{'dtype':<10}{'inputs':<9}{'B':>4}{'step ms':>10}{'p90 ms':>9}{'samples/s':>11}{'TFLOP':>8}"
+    print(hdr + f"{'MFU':>7}{'compile s':>11}")
+    for c in args.configs.split(","):
+        for dt in args.dtypes.split(","):
+            for inp in args.inputs.split(","):
+                r = bench(c, args.batch, args.steps, dt, inp)
+                rows.append(r)
+                mfu = f"{r['mfu'] * 100:.1f}%" if r["mfu"] else "-"
+                print(
+                    f"{c:<7}{dt:<10}{inp:<9}{r['batch']:>4}{r['step_ms']:>10.1f}{r['p90_ms']:>9.1f}"
+                    f"{r['samples_per_s']:>11.1f}{r['tflops_per_step']:>8.2f}{mfu:>7}{r['compile_s']:>11.1f}",
+                    flush=True,
+                )
+    if args.json:
+        os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump({"device": getattr(dev, "device_kind", dev.platform), "rows": rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
