@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import jax
@@ -23,6 +24,10 @@ from uva_jax.configs_io import load_config
 from uva_jax.training import sharding
 from uva_jax.training.metrics import peak_flops, step_flops
 from uva_jax.training.trainer import Setup
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
 
 
 def synthetic_batch(model_cfg, b: int, inputs: str, seed: int = 0) -> dict[str, np.ndarray]:
@@ -40,18 +45,24 @@ def synthetic_batch(model_cfg, b: int, inputs: str, seed: int = 0) -> dict[str, 
     return out
 
 
-def bench(config: str, batch: int, steps: int, dtype: str, inputs: str) -> dict:
+def bench(config: str, batch: int, steps: int, dtype: str, inputs: str, dispatch: str = "switch") -> dict:
     cfg = load_config(f"configs/uva_pusht.py:{config}")
+    cfg.model.mode_dispatch = dispatch
     cfg.model.compute_dtype = dtype
     cfg.model.vae_dtype = dtype
     cfg.train.batch_size = batch
+    t_start = time.perf_counter()
     s = Setup(cfg)
     gb = sharding.global_batch(synthetic_batch(s.model_cfg, batch, inputs), s.mesh)
     with jax.set_mesh(s.mesh):
-        state = s.init(jax.random.key(0))
+        state = jax.block_until_ready(s.init(jax.random.key(0)))
+        _log(f"  [{config} {dtype} {inputs}] setup + init {time.perf_counter() - t_start:.1f} s")
         t0 = time.perf_counter()
-        compiled = s.jit_step.lower(state, gb).compile()
+        lowered = s.jit_step.lower(state, gb)
+        _log(f"  [{config} {dtype} {inputs}] traced + lowered {time.perf_counter() - t0:.1f} s")
+        compiled = lowered.compile()
         compile_s = time.perf_counter() - t0
+        _log(f"  [{config} {dtype} {inputs}] compiled {compile_s:.1f} s")
         flops = step_flops(compiled)
         for _ in range(3):  # warm-up (all mode branches exist in one program)
             state, m = compiled(state, gb)
@@ -66,6 +77,7 @@ def bench(config: str, batch: int, steps: int, dtype: str, inputs: str) -> dict:
     peak = peak_flops()
     return {
         "config": config,
+        "dispatch": dispatch,
         "dtype": dtype,
         "inputs": inputs,
         "batch": batch,
@@ -86,24 +98,30 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--inputs", default="frames,latents")
+    p.add_argument("--dispatch", default="switch", help="mode dispatch(es): switch,masked")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     dev = jax.devices()[0]
     print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()} | jax {jax.__version__}")
     rows = []
-    hdr = f"{'config':<7}{'dtype':<10}{'inputs':<9}{'B':>4}{'step ms':>10}{'p90 ms':>9}{'samples/s':>11}{'TFLOP':>8}"
-    print(hdr + f"{'MFU':>7}{'compile s':>11}")
-    for c in args.configs.split(","):
-        for dt in args.dtypes.split(","):
-            for inp in args.inputs.split(","):
-                r = bench(c, args.batch, args.steps, dt, inp)
-                rows.append(r)
-                mfu = f"{r['mfu'] * 100:.1f}%" if r["mfu"] else "-"
-                print(
-                    f"{c:<7}{dt:<10}{inp:<9}{r['batch']:>4}{r['step_ms']:>10.1f}{r['p90_ms']:>9.1f}"
-                    f"{r['samples_per_s']:>11.1f}{r['tflops_per_step']:>8.2f}{mfu:>7}{r['compile_s']:>11.1f}",
-                    flush=True,
-                )
+    hdr = f"{'config':<7}{'dispatch':<9}{'dtype':<10}{'inputs':<9}{'B':>4}{'step ms':>10}{'p90 ms':>9}"
+    print(hdr + f"{'samples/s':>11}{'TFLOP':>8}{'MFU':>7}{'compile s':>11}")
+    combos = [
+        (c, d, dt, inp)
+        for c in args.configs.split(",")
+        for d in args.dispatch.split(",")
+        for dt in args.dtypes.split(",")
+        for inp in args.inputs.split(",")
+    ]
+    for c, d, dt, inp in combos:
+        r = bench(c, args.batch, args.steps, dt, inp, d)
+        rows.append(r)
+        mfu = f"{r['mfu'] * 100:.1f}%" if r["mfu"] else "-"
+        print(
+            f"{c:<7}{d:<9}{dt:<10}{inp:<9}{r['batch']:>4}{r['step_ms']:>10.1f}{r['p90_ms']:>9.1f}"
+            f"{r['samples_per_s']:>11.1f}{r['tflops_per_step']:>8.2f}{mfu:>7}{r['compile_s']:>11.1f}",
+            flush=True,
+        )
     if args.json:
         os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
         with open(args.json, "w") as f:

@@ -124,6 +124,7 @@ def model(**kw) -> mlc.ConfigDict:
         history_action_mask_ratio=0.5,
         modes=ALL_MODES,
         per_example_modes=False,
+        mode_dispatch="switch",
         video_num_iters=1,
         cfg=1.0,
         cfg_schedule="linear",
@@ -196,6 +197,7 @@ def train(**kw) -> mlc.ConfigDict:
         eval_episodes=16,
         eval_max_steps=300,
         eval_action_steps="100",
+        init_on="host",  # host: eager init on the CPU, then placed; device: jitted sharded init
         init_from="",  # stage 2: a stage-1 workdir/checkpoint (EMA params, name+shape matching)
         vae_checkpoint="",  # a uva-train-vae workdir/checkpoint (frozen VAE)
         tensorboard=True,

@@ -109,3 +109,29 @@ def test_missing_actions_is_a_clear_error(setup):
         model.compute_loss(params, b, jax.random.key(0), mode="policy")
     loss, _ = model.compute_loss(params, b, jax.random.key(0), mode="video")  # video needs none
     assert np.isfinite(float(loss))
+
+
+def test_masked_dispatch_equals_switch():
+    """``mode_dispatch="masked"`` (one program) gives the switch's mode, loss and gradients."""
+    import jax
+    import numpy as np
+    from conftest import make_batch, tiny_model_config
+
+    from uva_jax.models.uva import UVA
+
+    sw, mk = UVA(tiny_model_config()), UVA(tiny_model_config(mode_dispatch="masked"))
+    params = sw.init(jax.random.key(0))
+    batch = make_batch(sw.config, jax.random.key(1), batch=3)
+    fa = jax.jit(jax.value_and_grad(lambda p, k: sw.compute_loss(p, batch, k), has_aux=True))
+    fb = jax.jit(jax.value_and_grad(lambda p, k: mk.compute_loss(p, batch, k), has_aux=True))
+    seen = set()
+    for i in range(8):
+        k = jax.random.key(10 + i)
+        (la, ma), ga = fa(params, k)
+        (lb, mb), gb = fb(params, k)
+        assert int(ma["mode"]) == int(mb["mode"])
+        seen.add(int(ma["mode"]))
+        np.testing.assert_allclose(float(la), float(lb), rtol=1e-5)
+        for x, y in zip(jax.tree.leaves(ga), jax.tree.leaves(gb), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    assert len(seen) >= 3

@@ -129,6 +129,10 @@ class UVAConfig:
     # Training-mode selection.
     modes: tuple[str, ...] = TASK_MODES
     per_example_modes: bool = False
+    # How a per-batch random mode is dispatched: "switch" (lax.switch, one branch per mode: only the
+    # mode's heads run) or "masked" (one program through the per-example masks: both heads always
+    # run, ~len(modes)x smaller program -> much faster compiles). Same losses and gradients.
+    mode_dispatch: str = "switch"
     # Inference defaults.
     video_num_iters: int = 1
     cfg: float = 1.0
@@ -221,6 +225,8 @@ class UVAConfig:
                 err("modes", f"{bad} need a video head but predict_video=False")
         if self.compute_dtype not in ("float32", "bfloat16", "float16"):
             err("compute_dtype", f"unsupported {self.compute_dtype!r}")
+        if self.mode_dispatch not in ("switch", "masked"):
+            err("mode_dispatch", f"unsupported {self.mode_dispatch!r} (switch | masked)")
         if self.vae_dtype not in ("float32", "bfloat16", "float16"):
             err("vae_dtype", f"unsupported {self.vae_dtype!r}")
         if self.cfg_schedule not in ("linear", "constant"):

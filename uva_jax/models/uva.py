@@ -240,6 +240,12 @@ class UVA:
             ids = self._sample_mode_ids(k_mode, b, has_actions)
             return self._loss_core(flags=None, mode_ids=ids, **common, mode_index=None)
         choice = jax.random.randint(k_mode, (), 0, len(cfg.modes))
+        if cfg.mode_dispatch == "masked" and len(cfg.modes) > 1:
+            # one mode for the whole batch as with lax.switch, but through the per-example masks:
+            # one program instead of one per mode (much faster to compile; both heads always run)
+            mid = jnp.asarray([mode_id(m) for m in cfg.modes], jnp.int32)[choice]
+            loss, metrics = self._loss_core(flags=None, mode_ids=jnp.full((b,), mid), **common, mode_index=None)
+            return loss, {**metrics, "mode": mid}
         branches = [
             functools.partial(lambda c, m: self._loss_core(flags=mode_spec(m), **c, mode_index=mode_id(m)), m=m)
             for m in cfg.modes

@@ -103,7 +103,32 @@ class Setup:
         )
 
     def init(self, key: jax.Array) -> TrainState:
-        return jax.jit(lambda k: init_state(self.model, self.tx, k), out_shardings=self.state_sharding)(key)
+        """Fresh state on the mesh. ``train.init_on="host"`` (default) runs the initialisers eagerly
+        on the host CPU and places the result (seconds; a jitted init of the paper model takes
+        minutes to compile on a GPU); ``"device"`` jits it with sharded outputs (for models that
+        do not fit in host memory)."""
+        where = self.cfg.train.get("init_on", "host")
+        cpu = None
+        if where == "host":
+            try:
+                cpu = jax.local_devices(backend="cpu")[0]
+            except RuntimeError:
+                cpu = None
+        if cpu is None:
+            return jax.jit(lambda k: init_state(self.model, self.tx, k), out_shardings=self.state_sharding)(key)
+        with jax.default_device(cpu):
+            host = jax.device_get(init_state(self.model, self.tx, jax.device_put(key, cpu)))
+        return place(host, self.state_sharding)
+
+
+def place(host_tree: Any, shardings: Any) -> Any:
+    """Host numpy tree -> global arrays with ``shardings`` (every process passes the same values)."""
+
+    def one(x, s):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, s, lambda idx: x[idx])
+
+    return jax.tree.map(one, host_tree, shardings)
 
 
 def _apply_inits(setup: Setup, state: TrainState) -> TrainState:

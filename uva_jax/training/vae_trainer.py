@@ -23,7 +23,8 @@ train step is one jitted pure function of ``(state, frames)``; the batch is shar
 
 PSNR (dB, mean over images of the per-image PSNR, peak 255, recon clipped to [-1, 1]):
 ``psnr`` = at the model resolution against the resized input; ``psnr_orig`` = the recon resized
-back (bilinear, as ``F.interpolate``) to the frame size against the original uint8 frames. The eval
+back (bilinear, as ``F.interpolate``) to the frame size against the original uint8 frames; for
+reference, ``psnr_orig_resize_only`` is that round trip without the autoencoder. The eval
 reconstructs from the posterior mean; the train metric uses the sampled posterior.
 
 Workdir: ``config.json``, ``metrics.jsonl`` (``kind`` = ``train`` | ``eval``), ``samples/*.png``
@@ -387,6 +388,10 @@ class _Fns:
             state = self._init(seed, jnp.float32(logvar_init))
         return jax.device_put(state, self.repl)
 
+    def put_batch(self, frames: np.ndarray) -> Array:
+        """The global batch (identical on every process) -> an array sharded over ``data``."""
+        return jax.make_array_from_callback(frames.shape, self.data, lambda idx: frames[idx])
+
     # state = {step, params (VAE pure dict), logvar, opt_state, key (uint32 key data)[, disc_params, disc_opt_state]}
     def _init(self, seed: int, logvar_init: Array) -> dict[str, Any]:
         k_vae, k_disc, k_train = jax.random.split(jax.random.key(seed), 3)
@@ -464,11 +469,14 @@ class _Fns:
         x = preprocess(frames, self.vae_cfg.resolution)
         mean, _ = vae.moments(x)
         recon = jnp.clip(vae.decode(mean), -1.0, 1.0)
-        back = _to_255(_resize_hw(recon, frames.shape[1], frames.shape[2]))
+        h, w = frames.shape[1:3]
+        orig = frames.astype(jnp.float32)
         real255, rec255 = _to_255(x), _to_255(recon)
         return {
             "psnr": psnr(real255, rec255),
-            "psnr_orig": psnr(frames.astype(jnp.float32), back),
+            "psnr_orig": psnr(orig, _to_255(_resize_hw(recon, h, w))),
+            # the resize round trip alone (frame size -> resolution -> frame size): psnr_orig's ceiling
+            "psnr_orig_resize_only": psnr(orig, _to_255(_resize_hw(x, h, w))),
             "l1": jnp.mean(jnp.abs(x - recon), axis=(1, 2, 3)),
             "real": jnp.round(real255).astype(jnp.uint8),
             "recon": jnp.round(rec255).astype(jnp.uint8),
@@ -659,8 +667,9 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
 
     os.makedirs(workdir, exist_ok=True)
     full_cfg = _plain(config) if not isinstance(config, VAETrainConfig) else dataclasses.asdict(config)
-    with open(os.path.join(workdir, "config.json"), "w") as f:
-        json.dump({"config": full_cfg, "data_dir": os.path.abspath(data_dir)}, f, indent=1, default=str)
+    if _is_main():
+        with open(os.path.join(workdir, "config.json"), "w") as f:
+            json.dump({"config": full_cfg, "data_dir": os.path.abspath(data_dir)}, f, indent=1, default=str)
     ckpt_dir = os.path.join(workdir, CHECKPOINT_DIR)
     mgr = CheckpointManager(
         ckpt_dir,
@@ -688,29 +697,32 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
             state, resumed_from = restored.state, restored.step
             start = int(jax.device_get(state["step"]))
             _truncate_metrics(metrics_fn, start)
-        elif os.path.exists(metrics_fn):
+        elif _is_main() and os.path.exists(metrics_fn):
             os.remove(metrics_fn)
 
         ev_idx = eval_indices(eval_pool, tc.eval_frames, cfg.seed)
         eb = max(n_dev, -(-min(tc.eval_batch, max(1, len(ev_idx))) // n_dev) * n_dev)
 
         def evaluate(step: int, params: Params) -> dict[str, float]:
-            sums = {"psnr": 0.0, "psnr_orig": 0.0, "l1": 0.0}
+            sums = {"psnr": 0.0, "psnr_orig": 0.0, "psnr_orig_resize_only": 0.0, "l1": 0.0}
+
+            def run(idx: np.ndarray) -> dict[str, Array]:
+                frames = eval_pool.frames[np.pad(idx, (0, eb - len(idx)), mode="edge")]
+                return fns.eval_step(params, fns.put_batch(frames))
+
             for j in range(0, len(ev_idx), eb):
                 idx = ev_idx[j : j + eb]
-                frames = eval_pool.frames[np.pad(idx, (0, eb - len(idx)), mode="edge")]
-                out = fns.eval_step(params, jax.device_put(frames, fns.data))
-                vals = jax.device_get({k: out[k] for k in sums})
+                vals = jax.device_get({k: v for k, v in run(idx).items() if k in sums})
                 for k in sums:
                     sums[k] += float(np.sum(vals[k][: len(idx)]))
-                if j == 0 and tc.n_samples > 0:
-                    k = min(tc.n_samples, len(idx))
-                    real, rec = jax.device_get((out["real"][:k], out["recon"][:k]))
-                    _write_grid(os.path.join(workdir, "samples", f"recon_{step:07d}.png"), real, rec)
+            if tc.n_samples > 0 and _is_main():  # evenly spread over the eval frames
+                k = min(tc.n_samples, len(ev_idx), eb)
+                out = run(ev_idx[np.linspace(0, len(ev_idx) - 1, k).round().astype(int)])
+                real, rec = jax.device_get((out["real"][:k], out["recon"][:k]))
+                _write_grid(os.path.join(workdir, "samples", f"recon_{step:07d}.png"), real, rec)
             res = {k: v / len(ev_idx) for k, v in sums.items()}
-            rec = {"kind": "eval", "step": step, **res, "frames": int(len(ev_idx)), "split": eval_pool.split}
-            _append(metrics_fn, rec)
-            return res
+            _append(metrics_fn, {"kind": "eval", "step": step, **res, "frames": len(ev_idx), "split": eval_pool.split})
+            return {"step": step, **res}
 
         pending: list[tuple[int, dict]] = []
         last_train: dict[str, Any] = {}
@@ -746,19 +758,19 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
                 "image_size": [int(h), int(w)],
                 "psnr": last_eval.get("psnr"),
                 "psnr_orig": last_eval.get("psnr_orig"),
-                "psnr_note": "eval PSNR (dB): psnr at vae.resolution, psnr_orig at the frame size",
+                "eval_step": last_eval.get("step"),
+                "psnr_note": "eval PSNR (dB) at eval_step: psnr at vae.resolution, psnr_orig at the frame size",
             }
             mgr.save(step, state=state, params=state["params"], meta=meta, force=force)
 
         bar = tqdm(total=tc.steps, initial=start, disable=not tc.progress, desc="vae", dynamic_ncols=True)
-        batch_fn = functools.partial(
-            lambda s, pool: sample_batch(pool, s, tc.batch_size, cfg.seed, cfg.data), pool=train_pool
+        prefetch = _Prefetch(
+            lambda s: sample_batch(train_pool, s, tc.batch_size, cfg.seed, cfg.data), start, tc.steps, tc.prefetch
         )
-        prefetch = _Prefetch(batch_fn, start, tc.steps, tc.prefetch)
         step = start
         disc_on = cfg.loss.use_disc
         while step < tc.steps:
-            frames = jax.device_put(prefetch.get(), fns.data)
+            frames = fns.put_batch(prefetch.get())
             gan = disc_on and step >= cfg.loss.disc_start
             state, m = fns.train_step[gan](state, frames)
             step += 1
@@ -787,6 +799,7 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
         "step": step,
         "psnr": last_eval["psnr"],
         "psnr_orig": last_eval["psnr_orig"],
+        "psnr_orig_resize_only": last_eval["psnr_orig_resize_only"],
         "eval_l1": last_eval["l1"],
         "eval_frames": int(len(ev_idx)),
         "eval_split": eval_pool.split,
@@ -797,21 +810,29 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
     r = cfg.vae.resolution
     print(
         f"VAE training done at step {step}: eval PSNR {result['psnr']:.2f} dB at {r}x{r} (model resolution), "
-        f"{result['psnr_orig']:.2f} dB at {h}x{w} (original frames), over {result['eval_frames']} "
+        f"{result['psnr_orig']:.2f} dB at {h}x{w} (original frames; the resize round trip alone gives "
+        f"{result['psnr_orig_resize_only']:.2f} dB), over {result['eval_frames']} "
         f"{eval_pool.split} frames; checkpoints in {ckpt_dir}",
         flush=True,
     )
     return result
 
 
+def _is_main() -> bool:
+    """Only process 0 writes metrics, samples and config.json (checkpoints: every process, via orbax)."""
+    return jax.process_index() == 0
+
+
 def _append(fn: str, record: Mapping[str, Any]) -> None:
+    if not _is_main():
+        return
     with open(fn, "a") as f:
         f.write(json.dumps(record) + "\n")
 
 
 def _truncate_metrics(fn: str, step: int) -> None:
     """Drop metric records past ``step`` (written after the checkpoint we resume from)."""
-    if not os.path.exists(fn):
+    if not _is_main() or not os.path.exists(fn):
         return
     with open(fn) as f:
         lines = [ln for ln in f if ln.strip()]

@@ -1,0 +1,53 @@
+"""``uva-train-vae --config configs/vae_pusht.py:small --data DIR --workdir WD [--config.x=y ...]``:
+train the KL autoencoder on a dataset's frames (resumes from the latest checkpoint in WD).
+
+The trained params (``WD/checkpoints``, item ``params``) have the layout of UVA ``params["vae"]``;
+load them with ``uva_jax.training.vae_trainer.load_vae_params(WD)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="uva-train-vae",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Overrides: --config.train.steps=5000 --config.optim.lr=2e-4 --config.loss.disc_weight=0.5 ...",
+    )
+    p.add_argument("--config", required=True, help="config spec, e.g. configs/vae_pusht.py:small")
+    p.add_argument("--data", required=True, help="dataset directory (data_pipelines.generate / importers)")
+    p.add_argument("--workdir", required=True, help="output directory: checkpoints, metrics.jsonl, samples")
+    p.add_argument("--json", action="store_true", help="print the final metrics as JSON")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args, overrides = build_parser().parse_known_args(argv)
+    bad = [o for o in overrides if not o.startswith("--config.")]
+    if bad:
+        print(f"uva-train-vae: unknown arguments {bad}", file=sys.stderr)
+        return 2
+
+    from uva_jax.configs_io import load_config
+    from uva_jax.data.episodes import DataError
+    from uva_jax.training.vae_trainer import train_vae
+
+    try:
+        cfg = load_config(args.config, overrides)
+        result = train_vae(cfg, args.data, args.workdir)
+    except (DataError, FloatingPointError, ValueError, KeyError, FileNotFoundError) as e:
+        print(f"uva-train-vae: error: {e}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(result, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
