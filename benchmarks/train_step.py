@@ -54,9 +54,9 @@ def bench(config: str, batch: int, steps: int, dtype: str, inputs: str, dispatch
     t_start = time.perf_counter()
     s = Setup(cfg)
     gb = sharding.global_batch(synthetic_batch(s.model_cfg, batch, inputs), s.mesh)
+    state = jax.block_until_ready(s.init(jax.random.key(0)))
+    _log(f"  [{config} {dtype} {inputs}] setup + init {time.perf_counter() - t_start:.1f} s")
     with jax.set_mesh(s.mesh):
-        state = jax.block_until_ready(s.init(jax.random.key(0)))
-        _log(f"  [{config} {dtype} {inputs}] setup + init {time.perf_counter() - t_start:.1f} s")
         t0 = time.perf_counter()
         lowered = s.jit_step.lower(state, gb)
         _log(f"  [{config} {dtype} {inputs}] traced + lowered {time.perf_counter() - t0:.1f} s")

@@ -106,7 +106,7 @@ class Setup:
         """Fresh state on the mesh. ``train.init_on="host"`` (default) runs the initialisers eagerly
         on the host CPU and places the result (seconds; a jitted init of the paper model takes
         minutes to compile on a GPU); ``"device"`` jits it with sharded outputs (for models that
-        do not fit in host memory)."""
+        do not fit in host memory). Call it outside ``jax.set_mesh`` (eager host ops)."""
         where = self.cfg.train.get("init_on", "host")
         cpu = None
         if where == "host":
@@ -232,13 +232,14 @@ def train(
         keep_every=int(t.get("keep_every", 0)) or None,
         async_save=bool(t.get("async_ckpt", True)),
     )
+    resume = ckpt.latest_step() is not None
+    if not resume:  # host-side init runs outside the mesh context (eager CPU ops)
+        state = _apply_inits(setup, setup.init(jax.random.key(seed)))
     with jax.set_mesh(setup.mesh):
-        if ckpt.latest_step() is not None:
+        if resume:
             restored = ckpt.restore(state=setup.abstract_state(), data_iter=it)
             state = restored.state
             log.warning("resumed from step %d (%s)", restored.step, wd / "checkpoints")
-        else:
-            state = _apply_inits(setup, setup.init(jax.random.key(seed)))
         summary = _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at)
     ckpt.close()
     return summary
