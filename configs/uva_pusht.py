@@ -35,7 +35,9 @@ def get_config(arg: str | None = None):
         )
     else:
         cfg.model = common.tiny_model()
-        cfg.data = common.data(horizon=8, pad_before=1, pad_after=1, frame_stride=2, frame_offset=1, n_obs_steps=4)
+        cfg.data = common.data(
+            horizon=8, pad_before=1, pad_after=1, frame_stride=2, frame_offset=1, n_obs_steps=4, n_action_steps=2
+        )
     cfg.train = common.train()
     if variant == "small":
         cfg.train.update(num_steps=30_000, ckpt_every=1000, sample_every=5000, eval_every=5000)

@@ -310,3 +310,27 @@ def test_bf16_vae_close_to_fp32_and_policy_adapter():
     pix2 = pix.copy()
     pix2[:, [0, 2]] = 0
     np.testing.assert_array_equal(act, pol(params, {"pixels": pix2}, jax.random.key(2)))
+
+
+def test_observability_val_samples_rollouts_and_grad_accum(tiny_dataset, tmp_path):
+    """A short run with gradient accumulation writes train/val/eval records (loss per mode, lr,
+    grad norm, throughput), a generated-vs-real gif and MJX rollout scores."""
+    import json
+
+    from uva_jax.configs_io import model_config
+    from uva_jax.evaluation.policies import rollout_evaluator
+    from uva_jax.models.uva import UVA
+    from uva_jax.training.trainer import train
+
+    cfg = tiny_cfg(tiny_dataset, num_steps=2, log_every=1, ckpt_every=100, grad_accum=2)
+    cfg.train.update(val_every=2, val_batches=1, sample_every=2, sample_count=2, eval_every=2)
+    ev = rollout_evaluator(UVA(model_config(cfg)), cfg.data, episodes=2, max_steps=8, num_steps="4")
+    train(cfg, tmp_path / "wd", evaluators=[ev])
+    recs = [json.loads(line) for line in (tmp_path / "wd" / "metrics.jsonl").read_text().splitlines()]
+    tr = [r for r in recs if r["split"] == "train"]
+    assert len(tr) == 2 and all(k in tr[0] for k in ("loss", "lr", "grad_norm", "samples_per_s", "loss/policy_planner"))
+    val = [r for r in recs if r["split"] == "val"]
+    assert val and np.isfinite(val[0]["loss/policy_planner"])
+    ev_rec = [r for r in recs if r["split"] == "eval"]
+    assert ev_rec and 0.0 <= ev_rec[0]["mean_score"] <= 1.0
+    assert list((tmp_path / "wd" / "samples").glob("step_*.gif"))

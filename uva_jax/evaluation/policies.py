@@ -72,6 +72,11 @@ def rollout_evaluator(
     if task == "pusht_m":
         keys = jax.random.split(jax.random.key(seed_start), episodes)
         goals = np.asarray(jax.vmap(samplers.random_goal)(keys))
+    if int(data_cfg["n_action_steps"]) > model.config.n_actions:
+        raise ValueError(
+            f"data.n_action_steps={data_cfg['n_action_steps']} exceeds the model's "
+            f"{model.config.n_actions} actions per chunk"
+        )
     backend = MJXBackend(make_pusht(task))
     rc = RunnerConfig(
         n_obs_steps=int(data_cfg["n_obs_steps"]),
