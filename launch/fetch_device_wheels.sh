@@ -13,7 +13,9 @@ pkgs=(ml_collections absl-py PyYAML tqdm pytest pluggy iniconfig pytest-xdist ex
   mujoco mujoco-core mujoco-mjx brax jaxopt trimesh glfw etils
   gymnasium farama-notifications cloudpickle gym-pusht pymunk pygame shapely cffi pycparser
   # data loading / checkpointed iterators (uva_jax.data, uva_jax.training); protobuf is in the image
-  grain array_record portpicker)
+  grain array_record portpicker
+  # jax.export serialisation (uva_jax.serving.export)
+  flatbuffers)
 args=()
 for p in "${pkgs[@]}"; do
   pin=$(grep -i -E "^${p//-/[-_]}==" constraints.txt || true)

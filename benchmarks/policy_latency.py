@@ -1,0 +1,225 @@
+"""Serving latency of the UVA policy (random weights) on the local device.
+
+    python benchmarks/policy_latency.py [--configs small,paper] [--dtypes fp32,bf16] [--batches 1,56]
+        [--steps 16,100] [--iters 1,8] [--reps 20] [--json OUT] [--profile DIR]
+
+Rows, per config (``configs/uva_pusht.py:<variant>``) and dtype (``model.compute_dtype`` and
+``model.vae_dtype``):
+
+* ``policy``: ``Policy.infer`` wall time (host uint8 history in -> env-unit actions on the host:
+  frame selection, transfer, VAE encode, trunk, the action-diffusion loop, unnormalise), per batch
+  size and action-diffusion step count. B=56 is the official PushT eval batch.
+* ``streaming``: ``StreamingPolicy.infer`` per policy call in steady state (``n_action_steps`` env
+  steps pushed between calls; for PushT 2 of the 4 history frames are new per call and encoded).
+* ``video``: ``UVA.generate_video`` (+ VAE decode of the future frames) at ``--video-batch`` for
+  ``--iters`` MAR iterations, with the config's video-diffusion steps.
+
+Median / p90 / min ms over ``--reps`` timed calls after ``--warmup`` untimed ones (the first call
+compiles; its compile time is reported). ``--profile DIR`` writes a jax.profiler trace of a few
+policy calls (first config and dtype, B=1). CPU smoke run: ``--configs tiny --reps 2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from uva_jax.configs_io import load_config, model_config  # noqa: E402
+from uva_jax.data.transforms import MinMaxNormalizer  # noqa: E402
+from uva_jax.models.uva import UVA  # noqa: E402
+from uva_jax.serving.policy import (  # noqa: E402
+    Policy,
+    StreamingPolicy,
+    enable_compilation_cache,
+    window_from_config,
+)
+
+DTYPES = {"fp32": "float32", "bf16": "bfloat16"}
+
+
+def stats(ts: list[float]) -> dict[str, float]:
+    return {
+        "median_ms": statistics.median(ts),
+        "p90_ms": float(np.percentile(ts, 90)),
+        "min_ms": min(ts),
+    }
+
+
+def host_init(model: UVA, seed: int = 0):
+    """Random params initialised eagerly on the host CPU (a jitted init of the paper model compiles
+    for minutes on a GPU), then placed on the default device."""
+    try:
+        cpu = jax.local_devices(backend="cpu")[0]
+    except RuntimeError:
+        cpu = None
+    if cpu is None:
+        return jax.jit(model.init)(jax.random.key(seed))
+    with jax.default_device(cpu):
+        host = jax.device_get(model.init(jax.device_put(jax.random.key(seed), cpu)))
+    return jax.device_put(host, jax.devices()[0])
+
+
+def time_policy(pol: Policy, obs: dict, reps: int, warmup: int) -> dict:
+    first = pol.infer(obs, key=0)["timing"]
+    for i in range(warmup):
+        pol.infer(obs, key=i)
+    ts = [pol.infer(obs, key=i)["timing"]["infer_ms"] for i in range(reps)]
+    return {**stats(ts), "compile_s": first.get("compile_ms", 0.0) / 1e3}
+
+
+def time_streaming(pol: Policy, b: int, n_action_steps: int, reps: int, warmup: int) -> dict:
+    lay = pol.layout
+    rng = np.random.default_rng(0)
+    pool = rng.integers(0, 256, (32, b, lay.image_size, lay.image_size, 3), dtype=np.uint8)
+    sp = StreamingPolicy(pol)
+    sp.push(pool[0])
+    t, ts, encoded, compile_s = 1, [], [], 0.0
+    warmup = max(warmup, 2)  # call 0 encodes the whole history, call 1 compiles the steady-state encode
+    # fill the history first, then time steady-state calls every n_action_steps env steps
+    while t < lay.n_obs_steps:
+        sp.push(pool[t % len(pool)])
+        t += 1
+    for c in range(warmup + reps + 1):
+        t0 = time.perf_counter()
+        out = sp.infer(key=c)
+        dt = (time.perf_counter() - t0) * 1e3
+        if c == 0:
+            compile_s = dt / 1e3
+        elif c > warmup:
+            ts.append(dt)
+            encoded.append(out["timing"]["encoded_frames"])
+        for _ in range(n_action_steps):
+            sp.push(pool[t % len(pool)])
+            t += 1
+    return {**stats(ts), "compile_s": compile_s, "encoded_frames": statistics.mode(encoded) if encoded else 0}
+
+
+def time_video(model: UVA, params, obs: dict, iters: int, reps: int, warmup: int) -> dict:
+    fn = jax.jit(functools.partial(model.generate_video, num_iters=iters, decode=True))
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(params, obs, jax.random.key(0)))
+    compile_s = time.perf_counter() - t0
+    for i in range(warmup):
+        jax.block_until_ready(fn(params, obs, jax.random.key(i)))
+    ts = []
+    for i in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(params, obs, jax.random.key(i)))
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return {**stats(ts), "compile_s": compile_s}
+
+
+def csv(text: str, cast=str) -> list:
+    return [cast(x.strip()) for x in text.split(",") if x.strip()]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--configs", default="small,paper", help="variants of configs/uva_pusht.py (tiny|small|paper)")
+    p.add_argument("--config-file", default=str(ROOT / "configs/uva_pusht.py"))
+    p.add_argument("--dtypes", default="fp32,bf16")
+    p.add_argument("--batches", default="1,56")
+    p.add_argument("--steps", default="16,100", help="action-diffusion step counts")
+    p.add_argument("--iters", default="1,8", help="video-generation MAR iterations")
+    p.add_argument("--video-batch", type=int, default=1)
+    p.add_argument("--reps", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--no-streaming", action="store_true")
+    p.add_argument("--no-video", action="store_true")
+    p.add_argument("--compilation-cache", default=None, help="persistent XLA cache dir (compile_s then shows hits)")
+    p.add_argument("--json", default=None, help="write the rows as JSON here")
+    p.add_argument("--profile", default=None, help="write a jax.profiler trace of a few policy calls here")
+    args = p.parse_args(argv)
+
+    if args.compilation_cache:
+        enable_compilation_cache(args.compilation_cache)
+    dev = jax.devices()[0]
+    kind = getattr(dev, "device_kind", "")
+    device = dev.platform if kind in ("", dev.platform) else f"{dev.platform} {kind}"
+    rows: list[dict] = []
+    rng = np.random.default_rng(0)
+    profiled = False
+    for variant in csv(args.configs):
+        exp = load_config(f"{args.config_file}:{variant}")
+        window = window_from_config(exp)
+        n_action_steps = window.get("n_action_steps", 8)
+        base = UVA(model_config(exp))
+        t0 = time.perf_counter()
+        params = host_init(base)
+        print(f"[{variant}] params initialised in {time.perf_counter() - t0:.1f}s", file=sys.stderr)
+        cfg = base.config
+        norm = {"action": MinMaxNormalizer.from_min_max(np.zeros(cfg.act_dim), np.full(cfg.act_dim, 512.0))}
+        for dname in csv(args.dtypes):
+            dtype = DTYPES.get(dname, dname)
+            # one model object per dtype: the streaming encoder program is shared across step counts
+            model = UVA(dataclasses.replace(cfg, compute_dtype=dtype, vae_dtype=dtype))
+            common = dict(config=variant, dtype=dname)
+            for steps in csv(args.steps, int):
+                pol = Policy(model, params, norm, **window, num_steps=steps)
+                for b in csv(args.batches, int):
+                    s = cfg.image_size
+                    obs = {"pixels": rng.integers(0, 256, (b, pol.layout.n_obs_steps, s, s, 3), dtype=np.uint8)}
+                    r = time_policy(pol, obs, args.reps, args.warmup)
+                    rows.append({**common, "what": "policy", "batch": b, "steps": steps, **r})
+                    print(f"  {rows[-1]}", file=sys.stderr)
+                    if not args.no_streaming:
+                        r = time_streaming(pol, b, n_action_steps, args.reps, args.warmup)
+                        rows.append({**common, "what": "streaming", "batch": b, "steps": steps, **r})
+                        print(f"  {rows[-1]}", file=sys.stderr)
+                    if args.profile and not profiled:
+                        Path(args.profile).mkdir(parents=True, exist_ok=True)
+                        with jax.profiler.trace(args.profile):
+                            for i in range(3):
+                                with jax.profiler.TraceAnnotation(f"policy_infer_{i}"):
+                                    pol.infer(obs, key=i)
+                        profiled = True
+                        print(f"  profiler trace -> {args.profile}", file=sys.stderr)
+                del pol
+            if not args.no_video and cfg.predict_video:
+                b, s = args.video_batch, cfg.image_size
+                obs = {"history_frames": jax.numpy.asarray(rng.integers(0, 256, (b, cfg.n_history, s, s, 3), np.uint8))}
+                for iters in csv(args.iters, int):
+                    r = time_video(model, params, obs, iters, max(1, args.reps // 2), min(args.warmup, 1))
+                    rows.append(
+                        {
+                            **common,
+                            "what": "video",
+                            "batch": b,
+                            "iters": iters,
+                            "steps": cfg.video_head.sample_steps,
+                            **r,
+                        }
+                    )
+                    print(f"  {rows[-1]}", file=sys.stderr)
+
+    print(f"device: {device} | jax {jax.__version__} | reps {args.reps} | random weights")
+    head = f"{'config':<7}{'dtype':<6}{'what':<11}{'B':>4}{'steps':>7}{'iters':>6}"
+    print(head + f"{'median ms':>11}{'p90 ms':>9}{'min ms':>9}{'compile s':>11}{'new fr':>7}")
+    for r in rows:
+        print(
+            f"{r['config']:<7}{r['dtype']:<6}{r['what']:<11}{r['batch']:>4}{r['steps']!s:>7}{r.get('iters', ''):>6}"
+            f"{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['min_ms']:>9.2f}{r['compile_s']:>11.1f}"
+            f"{r.get('encoded_frames', ''):>7}"
+        )
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps({"device": device, "jax": jax.__version__, "reps": args.reps, "rows": rows}, indent=1)
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,164 @@
+"""Serving Policy / StreamingPolicy on the tiny config (CPU): shapes, history-frame selection,
+unbatched requests, input errors, determinism, key forms, streaming == stateless."""
+
+import jax
+import numpy as np
+import pytest
+from conftest import ROOT, perturb_heads, tiny_model_config
+
+from uva_jax.data.transforms import MinMaxNormalizer
+from uva_jax.serving.exported import ObsLayout
+from uva_jax.serving.policy import Policy, StreamingPolicy, enable_compilation_cache, window_from_config
+
+NORM = MinMaxNormalizer.from_min_max([0.0, 0.0], [512.0, 512.0])  # PushT-like env units
+
+
+@pytest.fixture(scope="module")
+def setup():
+    from uva_jax.configs_io import load_config
+    from uva_jax.models.uva import UVA
+
+    cfg = tiny_model_config()
+    model = UVA(cfg)
+    params = perturb_heads(model.init(jax.random.key(0)), jax.random.key(1))
+    window = window_from_config(load_config(str(ROOT / "configs/uva_pusht.py:tiny")))
+    assert {k: window[k] for k in ("n_obs_steps", "frame_stride", "frame_offset")} == {
+        "n_obs_steps": 4,
+        "frame_stride": 2,
+        "frame_offset": 1,
+    }
+    pol = Policy(model, params, {"action": NORM.to_dict()}, **window)
+    return model, params, pol
+
+
+def frames(shape, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, shape, dtype=np.uint8)
+
+
+def close(a, b, tol=1e-5):
+    """Compare env-unit actions on the model's normalised scale."""
+    np.testing.assert_allclose(NORM.normalize(a), NORM.normalize(b), atol=tol, rtol=0)
+
+
+def test_infer_shapes_selection_unnormalisation_and_determinism(setup):
+    model, params, pol = setup
+    cfg = model.config
+    x = frames((2, 4, 32, 32, 3))
+    out = pol.infer({"pixels": x, "agent_pos": np.zeros((2, 4, 2))}, key=7)  # extra keys are ignored
+    a = out["actions"]
+    assert a.shape == (2, cfg.n_actions, cfg.act_dim) and a.dtype == np.float32
+    assert out["timing"]["compile_ms"] > 0 and out["timing"]["batch_size"] == 2
+    # the model sees frames frame_offset + k * frame_stride = {1, 3} of the 4-step history
+    assert pol.layout.history_indices == (1, 3)
+    sample = jax.jit(lambda p, f, k: model.sample_actions(p, {"history_frames": f}, k))
+    ref = NORM.unnormalize(np.asarray(sample(params, x[:, [1, 3]], jax.random.key(7))))
+    close(a, ref, 1e-6)
+    # already-selected history (T = n_history) gives the same actions; the program is reused
+    again = pol.infer({"pixels": x[:, [1, 3]]}, key=7)
+    np.testing.assert_array_equal(again["actions"], a)
+    assert "compile_ms" not in again["timing"]
+    # frames that the model does not see do not matter
+    y = x.copy()
+    y[:, [0, 2]] = 0
+    np.testing.assert_array_equal(pol.infer({"pixels": y}, key=7)["actions"], a)
+    # determinism and key forms: int seed == typed key == raw key data; another key differs
+    np.testing.assert_array_equal(pol.infer({"pixels": x}, key=jax.random.key(7))["actions"], a)
+    np.testing.assert_array_equal(pol.infer({"pixels": x}, key=jax.random.key_data(jax.random.key(7)))["actions"], a)
+    assert np.abs(pol.infer({"pixels": x}, key=8)["actions"] - a).max() > 1e-3
+    # the server / ExportedPolicy interface
+    np.testing.assert_array_equal(pol.infer_batch({"pixels": x}, seed=7)["actions"], a)
+    with pytest.raises(ValueError, match="infer_batch expects a batch"):
+        pol.infer_batch({"pixels": x[0]}, seed=7)
+    # key=None: fresh keys per call
+    r1, r2 = pol.infer({"pixels": x})["actions"], pol.infer({"pixels": x})["actions"]
+    assert np.abs(r1 - r2).max() > 1e-3
+
+
+def test_runner_adapter_matches_uva_policy(setup):
+    from uva_jax.evaluation.policies import uva_policy
+
+    model, params, pol = setup
+    hist = {"pixels": frames((3, 4, 32, 32, 3), seed=4), "agent_pos": np.zeros((3, 4, 2), np.float32)}
+    key = jax.random.fold_in(jax.random.key(2), 1)
+    ref = uva_policy(model, NORM, n_obs_steps=4, frame_stride=2, frame_offset=1)(params, hist, key)
+    close(pol.runner_policy()(None, hist, key), ref, 1e-6)
+
+
+def test_unbatched_request(setup):
+    _, _, pol = setup
+    x = frames((1, 4, 32, 32, 3), seed=1)
+    batched = pol.infer({"pixels": x}, key=3)["actions"]
+    single = pol.infer({"pixels": x[0]}, key=3)["actions"]
+    assert single.shape == batched.shape[1:]
+    np.testing.assert_array_equal(single, batched[0])
+
+
+@pytest.mark.parametrize(
+    "bad, words",
+    [
+        ({"pixels": np.zeros((2, 4, 32, 32, 3), np.float32)}, ["'pixels'", "uint8", "float32"]),
+        ({"pixels": np.zeros((2, 3, 32, 32, 3), np.uint8)}, ["'pixels'", "T = 2 or 4", "(2, 3, 32, 32, 3)"]),
+        ({"pixels": np.zeros((2, 4, 28, 28, 3), np.uint8)}, ["'pixels'", "(B, T, 32, 32, 3)", "(2, 4, 28, 28, 3)"]),
+        ({"pixels": np.zeros((32, 32, 3), np.uint8)}, ["'pixels'", "(32, 32, 3)"]),
+        ({"image": np.zeros((2, 4, 32, 32, 3), np.uint8)}, ["missing 'pixels'", "image"]),
+    ],
+)
+def test_bad_inputs_name_key_expected_and_got(setup, bad, words):
+    _, _, pol = setup
+    with pytest.raises(ValueError) as e:
+        pol.infer(bad, key=0)
+    for w in words:
+        assert w in str(e.value), (w, str(e.value))
+
+
+def test_extra_inputs_checked_for_shape_dtype_and_nan():
+    lay = ObsLayout(n_obs_steps=4, history_indices=(1, 3), image_size=8, extras=(("text", (5,)),))
+    px = np.zeros((2, 4, 8, 8, 3), np.uint8)
+    inputs, batched = lay.prepare({"pixels": px, "text": np.ones((2, 5), np.float64)})
+    assert batched and inputs["history_frames"].shape == (2, 2, 8, 8, 3) and inputs["text"].dtype == np.float32
+    inputs, batched = lay.prepare({"pixels": px[0], "text": np.ones(5, np.float32)})
+    assert not batched and inputs["text"].shape == (1, 5)
+    with pytest.raises(ValueError, match=r"obs\['text'\]: expected shape \(B, 5\) float32; got shape \(2, 4\)"):
+        lay.prepare({"pixels": px, "text": np.ones((2, 4), np.float32)})
+    with pytest.raises(ValueError, match=r"obs\['text'\]: contains NaN"):
+        lay.prepare({"pixels": px, "text": np.full((2, 5), np.nan, np.float32)})
+    with pytest.raises(ValueError, match=r"obs\['text'\]: expected a float32 array"):
+        lay.prepare({"pixels": px, "text": np.ones((2, 5), np.int32)})
+    with pytest.raises(ValueError, match="missing 'text'"):
+        lay.prepare({"pixels": px})
+
+
+def test_streaming_equals_stateless_and_encodes_only_new_frames(setup):
+    _, _, pol = setup
+    sp = StreamingPolicy(pol)
+    seq = frames((11, 3, 32, 32, 3), seed=2)
+    encoded = {}
+    for t, f in enumerate(seq):
+        sp.push(f)
+        if t in (0, 1, 4, 6, 8, 10):  # at reset (padded history), then every 2 env steps
+            out = sp.infer(key=t)
+            ref = pol.infer({"pixels": sp.history()}, key=t)["actions"]
+            close(out["actions"], ref)
+            encoded[t] = out["timing"]["encoded_frames"]
+    # history {t-2, t} (clamped at 0): a call 2 steps after the last one reuses frame t-2
+    assert encoded == {0: 1, 1: 1, 4: 2, 6: 1, 8: 1, 10: 1}
+    assert sorted(sp._moments) == [8, 10] and sorted(sp._frames) == [7, 8, 9, 10]
+    # window of the stateless equivalent: the last n_obs_steps frames
+    np.testing.assert_array_equal(sp.history(), seq[7:11].transpose(1, 0, 2, 3, 4))
+    sp.reset()
+    sp.push(seq[0, 0])  # unbatched
+    one = sp.infer(key=0)["actions"]
+    close(one, pol.infer({"pixels": np.stack([seq[0, 0]] * 4)}, key=0)["actions"])
+    with pytest.raises(ValueError, match="as the earlier pushes"):
+        sp.push(seq[1])
+    with pytest.raises(ValueError, match=r"frame: expected shape"):
+        sp.push(np.zeros((32, 32, 3), np.float32))
+
+
+def test_enable_compilation_cache(tmp_path):
+    old = jax.config.jax_compilation_cache_dir
+    try:
+        path = enable_compilation_cache(tmp_path / "xla")
+        assert jax.config.jax_compilation_cache_dir == path and (tmp_path / "xla").is_dir()
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)

@@ -1,0 +1,427 @@
+"""In-process serving policies: :class:`Policy` (stateless) and :class:`StreamingPolicy` (robot loop).
+
+``Policy.infer({"pixels": (B, T, H, W, 3) uint8}) -> {"actions": (B, n_actions, act_dim), "timing"}``
+runs one jitted program: uint8 frames -> VAE encode -> trunk -> the whole action-diffusion loop
+(a ``fori_loop`` on the device) -> unnormalise to env units. There is no host work between
+diffusion steps; the program is compiled ahead of time once per batch size (and PRNG impl) and
+kept. :func:`enable_compilation_cache` turns on JAX's persistent compilation cache
+(``jax_compilation_cache_dir``) so a restarted server skips the XLA compile.
+
+The observation history is the runner's (:mod:`uva_jax.evaluation.runner`): ``n_obs_steps``
+frames, oldest first; the model sees frames ``frame_offset + k * frame_stride`` of it (PushT:
+{3, 7, 11, 15} of 16), exactly as :func:`uva_jax.evaluation.policies.uva_policy` picks them.
+
+:class:`StreamingPolicy` is the stateful form for a control loop: ``push(frame)`` every env step,
+``infer()`` every ``n_action_steps``. It keeps the VAE posterior *moments* of the model's history
+frames between calls and encodes only frames it has not encoded before (PushT: 2 of 4 per call),
+then samples with the same key derivation as the stateless path, so the actions are the same
+(up to float reassociation, ~1e-6) for the same frames and key.
+
+The action normaliser is the training one (:class:`uva_jax.data.transforms.MinMaxNormalizer`,
+saved in the checkpoint meta); its stats are applied inside the program with the same formula.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import threading
+import time
+import weakref
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from uva_jax.data.transforms import MinMaxNormalizer
+from uva_jax.evaluation.policies import history_indices
+from uva_jax.serving.exported import ObsLayout, _fmt_shape
+
+DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "uva_jax", "xla")
+_ENCODERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> jitted encode_frames
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None, *, min_compile_time_s: float = 1.0) -> str:
+    """Turn on JAX's persistent compilation cache (``jax_compilation_cache_dir``).
+
+    ``path`` None: ``$JAX_COMPILATION_CACHE_DIR`` or ``~/.cache/uva_jax/xla``. Programs whose
+    compile took at least ``min_compile_time_s`` are written there and reused by later processes
+    (same jax/jaxlib version, device kind and flags). Call it before the first compile. Returns the path.
+    """
+    path = os.fspath(path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or DEFAULT_CACHE_DIR)
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
+    return path
+
+
+def as_normalizer(n: Any) -> MinMaxNormalizer:
+    """A MinMaxNormalizer, or its ``to_dict()`` form (checkpoint meta / normalizers.json)."""
+    return n if isinstance(n, MinMaxNormalizer) else MinMaxNormalizer.from_dict(n)
+
+
+def obs_layout(model_cfg: Any, *, n_obs_steps: int, frame_stride: int, frame_offset: int) -> ObsLayout:
+    """The request layout of a model config + the data config's frame selection."""
+    idx = history_indices(n_obs_steps, model_cfg.n_history, frame_stride, frame_offset)
+    extras: list[tuple[str, tuple[int, ...]]] = []
+    if model_cfg.text_dim:
+        extras.append(("text", (model_cfg.text_dim,)))
+    if model_cfg.proprio_dim:
+        extras.append(("proprio", (model_cfg.proprio_steps, model_cfg.proprio_dim)))
+    return ObsLayout(
+        n_obs_steps=int(n_obs_steps),
+        history_indices=tuple(int(i) for i in idx),
+        image_size=int(model_cfg.image_size),
+        channels=int(model_cfg.vae.in_channels),
+        extras=tuple(extras),
+    )
+
+
+def action_program(
+    model: Any, action_normalizer: MinMaxNormalizer, *, num_steps: int | str | None, temperature: float | None
+) -> Callable[[Any, Mapping[str, jax.Array], jax.Array], dict[str, jax.Array]]:
+    """``(params, obs, key) -> {"actions": env units}``: ``UVA.sample_actions`` + unnormalisation.
+
+    ``obs`` holds ``history_frames`` (uint8) or ``history_moments`` plus the config's extras. This
+    is the function that :class:`Policy`, :class:`StreamingPolicy` and the export all run."""
+    scale = np.asarray(action_normalizer.scale, np.float32)
+    offset = np.asarray(action_normalizer.offset, np.float32)
+
+    def program(params: Any, obs: Mapping[str, jax.Array], key: jax.Array) -> dict[str, jax.Array]:
+        a = model.sample_actions(params, obs, key, num_steps=num_steps, temperature=temperature)
+        # MinMaxNormalizer.unnormalize, on the device
+        return {"actions": ((a.astype(jnp.float32) - offset) / scale).astype(jnp.float32)}
+
+    return program
+
+
+def as_key(key: Any) -> jax.Array:
+    """int seed -> ``jax.random.key(seed)``; typed key -> itself; raw uint32 key data -> wrapped."""
+    if isinstance(key, (int, np.integer)):
+        return jax.random.key(int(key))
+    dtype = getattr(key, "dtype", None)
+    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+        if key.shape != ():
+            raise ValueError(f"key: expected one PRNG key (shape ()), got shape {key.shape}")
+        return key
+    kd = np.asarray(key)
+    if kd.dtype != np.uint32:
+        raise ValueError(f"key: expected an int seed, a jax.random.key or uint32 key data, got {kd.dtype} {kd.shape}")
+    return jax.random.wrap_key_data(kd)
+
+
+def _with_dtype(model: Any, dtype: Any) -> Any:
+    if dtype is None:
+        return model
+    name = jnp.dtype(dtype).name
+    cfg = model.config
+    if cfg.compute_dtype == name and cfg.vae_dtype == name:
+        return model
+    return type(model)(dataclasses.replace(cfg, compute_dtype=name, vae_dtype=name))
+
+
+class Policy:
+    """Stateless policy: ``infer(obs, key) -> {"actions": (B, n_actions, act_dim) env units, "timing"}``.
+
+    Args:
+      model: a ``UVA`` (static model description).
+      params: the full parameter tree (EMA trainable + frozen ``vae``); host or device arrays. They
+        are placed on ``device`` once.
+      normalizers: ``{"action": MinMaxNormalizer or its to_dict()}`` (other entries are ignored).
+      n_obs_steps, frame_stride, frame_offset: the data config's observation window (see module doc).
+      n_action_steps: how many of the chunk's actions the caller executes (metadata only).
+      num_steps: action-diffusion steps (None: the config's ``action_head.sample_steps``).
+      temperature: sampling temperature (None: the config's).
+      dtype: compute dtype of the trunk, heads and VAE (None: the config's ``compute_dtype`` /
+        ``vae_dtype``); params stay float32.
+      device: where params live and programs run (None: ``jax.devices()[0]``).
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        params: Any,
+        normalizers: Mapping[str, Any],
+        *,
+        n_obs_steps: int,
+        frame_stride: int,
+        frame_offset: int,
+        n_action_steps: int | None = None,
+        num_steps: int | str | None = None,
+        temperature: float | None = None,
+        dtype: Any | None = None,
+        device: Any | None = None,
+    ):
+        self.model = _with_dtype(model, dtype)
+        cfg = self.model.config
+        if not cfg.predict_action:
+            raise ValueError("Policy needs a model with an action head (config.predict_action=True)")
+        if "action" not in normalizers:
+            raise ValueError(f"normalizers must contain 'action' (got {sorted(normalizers)})")
+        self.action_normalizer = as_normalizer(normalizers["action"])
+        if np.shape(self.action_normalizer.scale) != (cfg.act_dim,):
+            raise ValueError(
+                f"action normalizer has {np.shape(self.action_normalizer.scale)} dims, model act_dim is {cfg.act_dim}"
+            )
+        self.normalizers = {k: as_normalizer(v) for k, v in normalizers.items()}
+        self.n_obs_steps, self.frame_stride, self.frame_offset = int(n_obs_steps), int(frame_stride), int(frame_offset)
+        self.n_action_steps = int(n_action_steps) if n_action_steps is not None else cfg.n_actions
+        self.num_steps = num_steps
+        self.temperature = temperature
+        self.layout = obs_layout(cfg, n_obs_steps=n_obs_steps, frame_stride=frame_stride, frame_offset=frame_offset)
+        self.device = device if device is not None else jax.devices()[0]
+        self.params = jax.device_put(params, self.device)
+        self.program = action_program(self.model, self.action_normalizer, num_steps=num_steps, temperature=temperature)
+        self._jit = jax.jit(self.program)
+        self._compiled: dict[Any, Any] = {}
+        self._lock = threading.Lock()  # compile once even when a server calls infer from several threads
+        self._calls = 0
+        self._base_key = jax.random.key(int.from_bytes(os.urandom(4), "little"))
+
+    # ---- construction ------------------------------------------------------------------------
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, **overrides: Any) -> Policy:
+        """A policy from a training checkpoint (a ``checkpoints/`` dir -> newest readable step, or a
+        step dir): the model config, normalizers and observation window come from its meta; the
+        EMA params from its ``params`` item. ``overrides`` replace any constructor argument."""
+        from uva_jax.config import uva_config_from_dict
+        from uva_jax.models.uva import UVA
+        from uva_jax.training import checkpoints
+
+        meta = checkpoints.read_meta(path)
+        if "model" not in meta or "normalizers" not in meta:
+            raise ValueError(f"checkpoint {path}: meta has no 'model' / 'normalizers' (keys: {sorted(meta)})")
+        model = overrides.pop("model", None) or UVA(uva_config_from_dict(meta["model"]))
+        params = overrides.pop("params", None)
+        if params is None:
+            params = checkpoints.restore_params(path, target=model.abstract_params())
+        normalizers = overrides.pop("normalizers", None) or meta["normalizers"]
+        kw = window_from_config(meta.get("config", {}))
+        kw.update(overrides)
+        return cls(model, params, normalizers, **kw)
+
+    # ---- inference ---------------------------------------------------------------------------
+    def _key(self, key: Any) -> jax.Array:
+        if key is None:
+            with self._lock:
+                key = jax.random.fold_in(self._base_key, self._calls)
+                self._calls += 1
+        return as_key(key)
+
+    def compiled(self, inputs: Mapping[str, Any], key: jax.Array) -> tuple[Any, float]:
+        """The AOT-compiled program for these input shapes (compiling it on first use): (fn, compile ms)."""
+        sig = (tuple((k, np.shape(v), str(np.asarray(v).dtype)) for k, v in sorted(inputs.items())), str(key.dtype))
+        fn = self._compiled.get(sig)
+        if fn is not None:
+            return fn, 0.0
+        with self._lock:
+            if sig in self._compiled:
+                return self._compiled[sig], 0.0
+            t0 = time.perf_counter()
+            fn = self._jit.lower(self.params, dict(inputs), key).compile()
+            self._compiled[sig] = fn
+            return fn, (time.perf_counter() - t0) * 1e3
+
+    def warmup(self, batch_sizes: tuple[int, ...] = (1,)) -> dict[int, float]:
+        """Compile the program for these batch sizes now; returns compile ms per batch size."""
+        out = {}
+        s, c = self.layout.image_size, self.layout.channels
+        for b in batch_sizes:
+            inputs = {"history_frames": np.zeros((b, self.layout.n_history, s, s, c), np.uint8)}
+            for name, shape in self.layout.extras:
+                inputs[name] = np.zeros((b, *shape), np.float32)
+            out[b] = self.compiled(inputs, jax.random.key(0))[1]
+        return out
+
+    def infer(self, obs: Mapping[str, Any], key: Any = None) -> dict[str, Any]:
+        """``obs["pixels"]`` uint8 (B, T, H, W, 3) or (T, H, W, 3), T = n_obs_steps or n_history
+        (+ ``text`` / ``proprio`` if the config uses them) -> ``{"actions", "timing"}``.
+
+        ``key``: int seed, ``jax.random.key`` or uint32 key data; None: a fresh key per call."""
+        t0 = time.perf_counter()
+        inputs, batched = self.layout.prepare(obs)
+        key = self._key(key)
+        fn, compile_ms = self.compiled(inputs, key)
+        t1 = time.perf_counter()
+        out = fn(self.params, inputs, key)
+        actions = np.asarray(out["actions"])
+        t2 = time.perf_counter()
+        timing = {"infer_ms": (t2 - t0) * 1e3, "program_ms": (t2 - t1) * 1e3, "batch_size": int(actions.shape[0])}
+        if compile_ms:
+            timing["compile_ms"] = compile_ms
+        return {"actions": actions if batched else actions[0], "timing": timing}
+
+    def infer_batch(self, obs: Mapping[str, Any], seed: int | None = None) -> dict[str, np.ndarray]:
+        """Batched request -> ``{"actions": (B, n_actions, act_dim)}`` (the interface of
+        ``ExportedPolicy.infer_batch`` and the server); ``seed`` None: a fresh key."""
+        px = np.asarray(obs["pixels"]) if isinstance(obs, Mapping) and "pixels" in obs else None
+        if px is not None and px.ndim != 5:
+            s = self.layout.image_size
+            raise ValueError(
+                f"obs['pixels']: infer_batch expects a batch (B, T, {s}, {s}, 3); got shape {_fmt_shape(px.shape)} "
+                "(use infer() for one unbatched request)"
+            )
+        return {"actions": self.infer(obs, key=seed)["actions"]}
+
+    def runner_policy(self) -> Callable[[Any, Mapping[str, np.ndarray], jax.Array], np.ndarray]:
+        """This policy as a runner policy ``(params, obs_history, key) -> actions`` (the runner's
+        ``params`` are ignored: this policy's own are used), like ``evaluation.policies.uva_policy``."""
+        return lambda _params, obs_history, key: self.infer({"pixels": obs_history["pixels"]}, key=key)["actions"]
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """What a client needs to know (the server's handshake; the export's metadata.json)."""
+        return policy_metadata(
+            self.model.config,
+            self.layout,
+            n_action_steps=self.n_action_steps,
+            num_steps=self.num_steps,
+            temperature=self.temperature,
+        )
+
+
+def policy_metadata(
+    cfg: Any, layout: ObsLayout, *, n_action_steps: int | None, num_steps: Any, temperature: Any
+) -> dict[str, Any]:
+    """Input / output layout and sampling settings of a policy (JSON-able)."""
+    stride = layout.history_indices[1] - layout.history_indices[0] if layout.n_history > 1 else None
+    return {
+        "inputs": layout.to_dict(),
+        "outputs": {"actions": {"shape": ["B", cfg.n_actions, cfg.act_dim], "dtype": "float32", "units": "env"}},
+        "n_obs_steps": layout.n_obs_steps,
+        "history_indices": list(layout.history_indices),
+        "frame_stride": stride,
+        "frame_offset": layout.history_indices[0],
+        "n_history": cfg.n_history,
+        "n_action_steps": int(n_action_steps) if n_action_steps is not None else cfg.n_actions,
+        "n_actions": cfg.n_actions,
+        "action_dim": cfg.act_dim,
+        "image_size": cfg.image_size,
+        "num_steps": str(num_steps if num_steps is not None else cfg.action_head.sample_steps),
+        "temperature": float(temperature if temperature is not None else cfg.action_head.temperature),
+        "compute_dtype": cfg.compute_dtype,
+        "vae_dtype": cfg.vae_dtype,
+    }
+
+
+def window_from_config(experiment_cfg: Mapping[str, Any]) -> dict[str, int]:
+    """``n_obs_steps`` / ``frame_stride`` / ``frame_offset`` / ``n_action_steps`` from an experiment
+    config (JSON dict or ConfigDict) with a ``data`` section; {} when it has none."""
+    data = experiment_cfg.get("data", None) if experiment_cfg else None
+    if not data:
+        return {}
+    keys = ("n_obs_steps", "frame_stride", "frame_offset", "n_action_steps")
+    return {k: int(data[k]) for k in keys if k in data}
+
+
+class StreamingPolicy:
+    """Stateful wrapper of a :class:`Policy` for a control loop.
+
+    Usage::
+
+        sp = StreamingPolicy(policy)
+        sp.push(obs0)                      # at reset: the first frame (B, H, W, 3) or (H, W, 3)
+        while True:
+            chunk = sp.infer()["actions"]  # every n_action_steps env steps
+            for a in chunk[..., :n_action_steps, :]:  # (per env step)
+                obs = env.step(a); sp.push(obs)
+
+    The equivalent stateless request is ``history()`` (the last ``n_obs_steps`` pushed frames,
+    padded at the start by repeating the first one, as the runner does): ``infer(key=k)`` gives
+    the same actions as ``policy.infer({"pixels": sp.history()}, key=k)``. The posterior moments
+    of every model frame are cached by its env-step index, so a call encodes only frames that no
+    earlier call encoded; moments (not posterior samples) are cached, so the posterior is sampled
+    with this call's key exactly as in the stateless program.
+    """
+
+    def __init__(self, policy: Policy):
+        self.policy = policy
+        model = policy.model
+        if model not in _ENCODERS:  # one jitted encoder per model, shared by its streaming policies
+            _ENCODERS[model] = jax.jit(model.encode_frames)
+        self._encode = _ENCODERS[model]
+
+        def sample(params, moments, extras, key):
+            obs = {"history_moments": jnp.stack(moments, axis=1), **extras}
+            return policy.program(params, obs, key)
+
+        self._sample = jax.jit(sample)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all frames (call at env reset, before pushing the first observation)."""
+        self.t = 0  # frames pushed
+        self._frames: dict[int, np.ndarray] = {}  # env-step index -> (B, H, W, C) uint8
+        self._moments: dict[int, jax.Array] = {}  # env-step index -> (B, h, w, 2z) on device
+        self._batch: int | None = None
+        self._batched = True
+        self.last_encoded = 0
+
+    def push(self, frame: Any) -> None:
+        """Append the newest observation frame: uint8 (B, H, W, 3), or (H, W, 3) for one env."""
+        lay = self.policy.layout
+        s, c = lay.image_size, lay.channels
+        x = np.asarray(frame)
+        if x.ndim not in (3, 4) or x.shape[-3:] != (s, s, c) or x.dtype != np.uint8:
+            raise ValueError(
+                f"frame: expected shape (B, {s}, {s}, {c}) or ({s}, {s}, {c}) uint8; "
+                f"got shape {_fmt_shape(x.shape)} ({x.dtype})"
+            )
+        batched = x.ndim == 4
+        if not batched:
+            x = x[None]
+        if self._batch is None:
+            self._batch, self._batched = x.shape[0], batched
+        elif x.shape[0] != self._batch or batched != self._batched:
+            want = f"({self._batch}, {s}, {s}, {c})" if self._batched else f"({s}, {s}, {c})"
+            raise ValueError(f"frame: expected shape {want} as the earlier pushes; got {_fmt_shape(np.shape(frame))}")
+        self._frames[self.t] = np.array(x)  # copy: the caller may reuse its buffer
+        self.t += 1
+        lo = self.t - lay.n_obs_steps
+        for i in [i for i in self._frames if i < lo]:
+            del self._frames[i]
+
+    def _window(self) -> list[int]:
+        """Env-step indices of the history window (oldest first, clamped to the first frame)."""
+        n = self.policy.layout.n_obs_steps
+        return [max(0, self.t - n + i) for i in range(n)]
+
+    def history(self) -> np.ndarray:
+        """The equivalent stateless ``pixels`` (B, n_obs_steps, H, W, 3) (unbatched if pushes were)."""
+        if not self.t:
+            raise RuntimeError("StreamingPolicy: push at least one frame first")
+        h = np.stack([self._frames[i] for i in self._window()], axis=1)
+        return h if self._batched else h[0]
+
+    def infer(self, extras: Mapping[str, Any] | None = None, key: Any = None) -> dict[str, Any]:
+        """Actions for the pushed history. ``extras``: ``text`` / ``proprio`` if the config uses
+        them (same shapes as in ``Policy.infer``). Returns ``{"actions", "timing"}``."""
+        if not self.t:
+            raise RuntimeError("StreamingPolicy: push at least one frame before infer()")
+        t0 = time.perf_counter()
+        pol, lay = self.policy, self.policy.layout
+        window = self._window()
+        needed = [window[i] for i in lay.history_indices]
+        inputs = lay.prepare_extras(extras or {}, self._batched, self._batch)
+        new = sorted(set(needed) - set(self._moments))
+        if new:
+            m = self._encode(pol.params, np.stack([self._frames[i] for i in new], axis=1))
+            for j, i in enumerate(new):
+                self._moments[i] = m[:, j]
+        t1 = time.perf_counter()
+        key = pol._key(key)
+        out = self._sample(pol.params, tuple(self._moments[i] for i in needed), inputs, key)
+        actions = np.asarray(out["actions"])
+        t2 = time.perf_counter()
+        for i in [i for i in self._moments if i < min(needed)]:  # indices only grow: never needed again
+            del self._moments[i]
+        self.last_encoded = len(new)
+        timing = {
+            "infer_ms": (t2 - t0) * 1e3,
+            "encode_dispatch_ms": (t1 - t0) * 1e3,
+            "encoded_frames": len(new),
+            "batch_size": int(actions.shape[0]),
+        }
+        return {"actions": actions if self._batched else actions[0], "timing": timing}
