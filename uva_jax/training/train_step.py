@@ -16,6 +16,8 @@ from flax import struct
 from uva_jax.training.optim import EMAConfig, ema_decay, ema_update
 
 FROZEN_KEYS = ("vae",)
+# optax.global_norm is deprecated in favour of optax.tree.norm (absent from older optax releases)
+_tree_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
 DEFAULT_EMA = EMAConfig()
 
 
@@ -101,7 +103,7 @@ def make_train_step(
     def step(state: TrainState, batch: Mapping[str, jax.Array]):
         key = step_key(state)
         loss, m, g = grads_of(state, batch, key)
-        gnorm = optax.global_norm(g)
+        gnorm = _tree_norm(g)
         finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
         updates, opt_state = tx.update(g, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
