@@ -122,10 +122,10 @@ def main() -> None:
             f"{r['samples_per_s']:>11.1f}{r['tflops_per_step']:>8.2f}{mfu:>7}{r['compile_s']:>11.1f}",
             flush=True,
         )
-    if args.json:
-        os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump({"device": getattr(dev, "device_kind", dev.platform), "rows": rows}, f, indent=1)
+        if args.json:  # after every row, so a run cut off at its time limit keeps what it measured
+            os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
+            with open(args.json, "w") as f:
+                json.dump({"device": getattr(dev, "device_kind", dev.platform), "rows": rows}, f, indent=1)
 
 
 if __name__ == "__main__":

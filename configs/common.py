@@ -219,6 +219,32 @@ def apply_stage(cfg: mlc.ConfigDict, stage: int) -> mlc.ConfigDict:
     return cfg
 
 
+def set_history(cfg: mlc.ConfigDict, n_history: int) -> mlc.ConfigDict:
+    """``n_history`` history frames at the config's frame spacing, the current observation last:
+    history frames ``offset + stride * k`` (k < H) with ``offset = stride - 1``, the future frames
+    right after, ``n_obs_steps = stride * H`` and ``horizon = stride * (H + n_future)``."""
+    h = int(n_history)
+    if h < 1:
+        raise ValueError(f"history={h}: need at least one history frame")
+    nf = int(cfg.model.n_future)
+    if max(h, nf) % min(h, nf):
+        raise ValueError(f"history={h}: must divide or be a multiple of n_future={nf} (e.g. 2, 4, 8 for 4)")
+    stride = int(cfg.data.frame_stride)
+    cfg.model.n_history = h
+    cfg.data.frame_offset = stride - 1
+    cfg.data.n_obs_steps = stride * h
+    cfg.data.horizon = stride * (h + nf)
+    return cfg
+
+
+def action_only(cfg: mlc.ConfigDict) -> mlc.ConfigDict:
+    """UVA-action: no video head, policy mode only (video loss and video modes off)."""
+    cfg.model.predict_video = False
+    cfg.model.modes = ("policy",)
+    cfg.train.sample_every = 0
+    return cfg
+
+
 def tiny_model(**kw) -> mlc.ConfigDict:
     """A CPU-test sized model: 32x32 frames, 4x4 token grid, 2+2 blocks of width 32."""
     m = model(

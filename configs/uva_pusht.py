@@ -1,9 +1,21 @@
 """UVA on PushT. Variants: ``paper`` (default; the official PushT model), ``small`` (one-GPU
 training run), ``tiny`` (CPU tests), ``pusht_m`` (multi-goal PushT, official model size).
 
-Arg: ``VARIANT[,stage=0|1|2]`` (stage 1 = video-only model, stage 2 = joint model initialised from
-stage 1's EMA via ``train.init_from``). Usage: ``configs/uva_pusht.py:small,stage=1`` plus dotted
-overrides, e.g. ``--config.model.trunk.width=384 --config.data.path=data/pusht``.
+Arg: ``VARIANT[,stage=0|1|2][,history=H][,action_only=1]``
+
+* ``stage``: 1 = video-only model, 2 = joint model initialised from stage 1's EMA via
+  ``train.init_from``; 0 (default) = one stage, all five modes.
+* ``history=H``: H history frames instead of the variant's (the paper's history-length sweep: 2,
+  4, 8 on PushT-M). Frames keep their spacing (every 4 env steps; every 2 for ``tiny``) and the
+  current observation stays the last history frame, so the window grows to ``stride * (H +
+  n_future)`` steps and the policy sees ``n_obs_steps = stride * H`` observations.
+* ``action_only=1``: the paper's UVA-action ablation: the same model without the video head,
+  trained in policy mode only (the official code's ``predict_video=False`` with
+  ``selected_training_mode=policy_model``).
+
+Usage: ``configs/uva_pusht.py:small,stage=1`` plus dotted overrides, e.g.
+``--config.model.trunk.width=384 --config.data.path=data/pusht``;
+``configs/uva_pusht.py:pusht_m,history=8``; ``configs/uva_pusht.py:small,action_only=1``.
 """
 
 from __future__ import annotations
@@ -12,7 +24,7 @@ from configs import common
 
 
 def get_config(arg: str | None = None):
-    a = common.parse_arg(arg, stage=0)
+    a = common.parse_arg(arg, stage=0, history=0, action_only=False)
     variant = a.variant or "paper"
     if variant not in ("paper", "small", "tiny", "pusht_m"):
         raise ValueError(f"uva_pusht: unknown variant {variant!r} (paper|small|tiny|pusht_m)")
@@ -46,4 +58,8 @@ def get_config(arg: str | None = None):
             batch_size=8, num_steps=200, log_every=10, ckpt_every=50, val_every=50, val_batches=1, eval_episodes=4
         )
         cfg.train.optim.warmup_steps = 10
+    if a.history:
+        common.set_history(cfg, int(a.history))
+    if a.action_only:
+        common.action_only(cfg)
     return common.apply_stage(cfg, a.stage)

@@ -142,3 +142,60 @@ def test_config_is_frozen_and_shapes_are_derived():
         cfg.act_dim = 3  # type: ignore[misc]
     assert (cfg.grid, cfg.tokens_per_frame, cfg.n_actions, cfg.action_repeat) == (16, 256, 16, 64)
     assert jax.tree_util.tree_leaves(UVA(cfg).abstract_params())
+
+
+@pytest.mark.parametrize("h", [1, 4])
+def test_history_sweep_configs_train_and_sample(h):
+    """configs/uva_pusht.py:VARIANT,history=H: H history frames at the variant's spacing, the current
+    observation last; the model takes them (concatenated or repeated onto the future slots)."""
+    import numpy as np
+
+    from uva_jax.configs_io import load_config, model_config
+    from uva_jax.data.windows import WindowSpec
+    from uva_jax.models.uva import UVA
+
+    for variant, stride in (("paper", 4), ("tiny", 2)):
+        cfg = load_config(f"configs/uva_pusht.py:{variant},history={2 * h}")
+        m = model_config(cfg)
+        w = WindowSpec.from_configs(cfg.data, m)
+        assert m.n_history == 2 * h and len(w.history_indices) == 2 * h
+        assert w.history_indices[-1] == cfg.data.n_obs_steps - 1  # current frame = last history frame
+        assert np.all(np.diff(w.frame_indices) == stride) and w.frame_indices[-1] == cfg.data.horizon - 1
+    model = UVA(m)
+    params = model.init(jax.random.key(0))
+    b, r = 2, m.image_size
+    rng = np.random.default_rng(0)
+    batch = {
+        "history_frames": rng.integers(0, 256, (b, m.n_history, r, r, 3), dtype=np.uint8),
+        "future_frames": rng.integers(0, 256, (b, m.n_future, r, r, 3), dtype=np.uint8),
+        "actions": rng.uniform(-1, 1, (b, m.n_actions, m.act_dim)).astype(np.float32),
+    }
+    for mode in ("policy", "video"):
+        loss, _ = model.compute_loss(params, batch, jax.random.key(1), mode=mode)
+        assert np.isfinite(float(loss))
+    a = model.sample_actions(params, {"history_frames": batch["history_frames"]}, jax.random.key(2))
+    assert a.shape == (b, m.n_actions, m.act_dim)
+
+
+def test_history_sweep_rejects_misaligned_history():
+    from uva_jax.configs_io import load_config
+
+    with pytest.raises(ValueError, match="history=3"):
+        load_config("configs/uva_pusht.py:paper,history=3")
+
+
+def test_uva_action_config_has_no_video_head():
+    """UVA-action (the paper's ablation): no video head, policy mode only."""
+    from uva_jax.configs_io import load_config, model_config
+    from uva_jax.models.uva import UVA
+
+    cfg = load_config("configs/uva_pusht.py:tiny,action_only=1")
+    m = model_config(cfg)
+    assert not m.predict_video and m.modes == ("policy",)
+    full = UVA(model_config(load_config("configs/uva_pusht.py:tiny"))).abstract_params()
+    ablated = UVA(m).abstract_params()
+    assert "video_head" in full and "video_head" not in ablated
+    n = lambda t: sum(x.size for x in jax.tree.leaves(t))  # noqa: E731
+    assert n(ablated) < n(full)
+    with pytest.raises(ValueError, match="video head"):
+        UVA(m).generate_video(None, {}, jax.random.key(0))

@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# One GPU device call per stage: install the carried wheels, then run the stage's benchmarks with
+# per-command time limits, teeing logs and JSON rows to $OUT (so a cut-off run keeps what it measured).
+#
+#   bash benchmarks/device/suite.sh train_step    # issue 5: official PyTorch step + ours, same card
+#   bash benchmarks/device/suite.sh latency       # issue 6: official predict_action + our policy
+#
+# Needs (carried): .wheels from launch/fetch_device_wheels.sh; .official from
+# benchmarks/official/fetch_official.sh + fetch_wheels.sh (the official code, random weights).
+set -uo pipefail
+stage=${1:?stage: train_step|latency}
+OUT=${OUT:-/tmp/out}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.85}
+python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .wheels/*.whl .official/wheels/*.whl \
+  2>&1 | tail -2
+export PYTHONPATH=$PWD:/tmp/site
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/card.txt"
+run() {  # run NAME SECONDS CMD...
+  local name=$1 secs=$2; shift 2
+  echo "=== $name (limit ${secs}s): $*"
+  local t0=$SECONDS
+  timeout "$secs" "$@" 2>&1 | tee "$OUT/$name.log"
+  echo "=== $name rc=${PIPESTATUS[0]} in $((SECONDS - t0)) s"
+}
+case $stage in
+  train_step)
+    run official ${T_OFFICIAL:-150} python benchmarks/official/train_step.py --repo .official/unified_video_action \
+      --batch 32 --json "$OUT/official_train_step.json"
+    run ours ${T_OURS:-400} python benchmarks/train_step.py --configs ${CONFIGS:-paper,small} --batch 32 \
+      --dtypes bfloat16 --inputs ${INPUTS:-latents,frames} --dispatch ${DISPATCH:-masked} \
+      --json "$OUT/train_step.json"
+    ;;
+  latency)
+    run official ${T_OFFICIAL:-200} python benchmarks/official/policy_latency.py --repo .official/unified_video_action \
+      --json "$OUT/official_latency.json"
+    run ours ${T_OURS:-330} python benchmarks/policy_latency.py --configs ${CONFIGS:-paper,small} \
+      --dtypes ${DTYPES:-bf16,fp32} --json "$OUT/policy_latency.json" ${EXTRA:-}
+    ;;
+  *) echo "unknown stage $stage" >&2; exit 2 ;;
+esac

@@ -1,0 +1,330 @@
+"""Generate the paper-table section of docs/RESULTS.md from evaluation run directories.
+
+    python docs/make_results.py --runs RUNS_DIR [RUNS_DIR ...] [--write docs/RESULTS.md]
+
+Every JSON the ``uva-eval`` commands write is found under the given directories (recursively) and
+classified by its fields, so the layout of the run directories is free:
+
+* ``uva-eval policy`` -> ``summary.json`` (``method``, ``task``, ``backend``, ``disturbance``,
+  ``n_history``, ``mean_score``, ``success_rate`` ...): the policy-learning, visual-disturbance,
+  history-length and cross-simulator tables;
+* ``uva-eval mpc`` -> ``mpc.json``; ``uva-eval inverse`` -> ``inverse.json``; ``uva-eval video`` ->
+  ``video.json``; ``uva-train`` workdirs -> ``run_info.json`` (card, steps, GPU-minutes).
+
+Each table puts the paper's numbers beside ours. Without ``--write`` the markdown is printed; with
+it, the text between ``<!-- BEGIN GENERATED: paper-tables -->`` and ``<!-- END GENERATED:
+paper-tables -->`` in the file is replaced (the markers are appended if absent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+BEGIN = "<!-- BEGIN GENERATED: paper-tables -->"
+END = "<!-- END GENERATED: paper-tables -->"
+
+# The paper's numbers (uva-paper.tex): Table "Policy Learning Results in Simulation" (mean score),
+# "Visual Generalization Results on PushT", "Success Rate on Block Pushing".
+PAPER_POLICY = {
+    "DP-C": {"pusht": 0.91, "pusht_m": 0.68},
+    "DP-T": {"pusht": 0.78, "pusht_m": 0.63},
+    "OpenVLA": {"pusht": 0.35, "pusht_m": 0.22},
+    "UniPi": {"pusht": 0.42, "pusht_m": 0.19},
+    "UVA-action": {"pusht": 0.45, "pusht_m": 0.46},
+    "UVA": {"pusht": 0.98, "pusht_m": 0.88},
+}
+PAPER_DISTURB = {
+    "DP-C": {"none": 0.91, "background": 0.12, "distractors": 0.21, "goal_color": 0.17},
+    "DP-T": {"none": 0.78, "background": 0.22, "distractors": 0.17, "goal_color": 0.28},
+    "OpenVLA": {"none": 0.35, "background": 0.17, "distractors": 0.13, "goal_color": 0.32},
+    "UniPi": {"none": 0.42, "background": 0.31, "distractors": 0.36, "goal_color": 0.40},
+    "UVA": {"none": 0.98, "background": 0.35, "distractors": 0.31, "goal_color": 0.64},
+}
+PAPER_MPC = {
+    "base (DP-C)": {"R-R": 0.20, "R-G": 0.50, "G-R": 0.60, "G-G": 0.20, "avg": 0.38},
+    "base + UVA": {"R-R": 0.80, "R-G": 0.70, "G-R": 0.50, "G-G": 0.40, "avg": 0.60},
+    "base + GT dynamics": {"R-R": 0.80, "R-G": 0.80, "G-R": 0.70, "G-G": 0.70, "avg": 0.75},
+}
+PAPER_FVD = {
+    "UniPi": {"Libero10": 56.55, "CupArrange": 71.37},
+    "UVA (1 step)": {"Libero10": 89.36},
+    "UVA (8 steps)": {"Libero10": 51.10, "CupArrange": 29.72},
+}
+METHOD_ORDER = ["DP-C", "DP-T", "OpenVLA", "UniPi", "UVA-action", "UVA"]
+DISTURBANCES = ["none", "background", "distractors", "goal_color"]
+DISTURB_NAMES = {"none": "Normal", "background": "BgColor", "distractors": "BgObject", "goal_color": "GoalColor"}
+
+
+def _load(path: Path) -> dict[str, Any] | None:
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        print(f"make_results: skipping {path}: {e}", file=sys.stderr)
+        return None
+    return d if isinstance(d, dict) else None
+
+
+def collect(roots: Iterable[str | Path]) -> dict[str, list[tuple[Path, dict[str, Any]]]]:
+    """All result JSONs under ``roots``, by kind: policy / mpc / inverse / video / run."""
+    out: dict[str, list[tuple[Path, dict[str, Any]]]] = {k: [] for k in ("policy", "mpc", "inverse", "video", "run")}
+    for root in roots:
+        root = Path(root)
+        if not root.exists():
+            raise SystemExit(f"make_results: {root} does not exist")
+        for p in sorted(root.rglob("*.json")):
+            kind = {
+                "summary.json": "policy",
+                "mpc.json": "mpc",
+                "inverse.json": "inverse",
+                "video.json": "video",
+                "run_info.json": "run",
+            }.get(p.name)
+            if kind is None:
+                continue
+            d = _load(p)
+            if d is None:
+                continue
+            if kind == "policy" and not {"mean_score", "task", "backend"} <= d.keys():
+                continue
+            out[kind].append((p, d))
+    return out
+
+
+def _fmt(x: float | None, nd: int = 2) -> str:
+    return "–" if x is None else f"{x:.{nd}f}"
+
+
+def _cell(d: dict[str, Any] | None) -> str:
+    if d is None:
+        return "–"
+    lo, hi = d.get("mean_score_ci95", [None, None])
+    ci = f" [{lo:.2f}, {hi:.2f}]" if lo is not None else ""
+    return f"**{d['mean_score']:.2f}**{ci} (n={d['n_episodes']})"
+
+
+def _methods(rows: Iterable[dict[str, Any]]) -> list[str]:
+    seen = {r.get("method", "UVA") for r in rows}
+    return [m for m in METHOD_ORDER if m in seen] + sorted(seen - set(METHOD_ORDER))
+
+
+def _policy_index(policy: list[tuple[Path, dict[str, Any]]]) -> dict[tuple, dict[str, Any]]:
+    """(method, task, backend, disturbance, n_history) -> the run with the most episodes."""
+    idx: dict[tuple, dict[str, Any]] = {}
+    for _, d in policy:
+        k = (d.get("method", "UVA"), d["task"], d["backend"], d.get("disturbance", "none"), d.get("n_history"))
+        if k not in idx or d["n_episodes"] > idx[k]["n_episodes"]:
+            idx[k] = d
+    return idx
+
+
+def _pick(idx, method, task, backend="mjx", disturbance="none", n_history=None):
+    """The entry for these settings; with ``n_history=None`` the default history (4) or any."""
+    cands = [v for k, v in idx.items() if k[:4] == (method, task, backend, disturbance)]
+    if n_history is not None:
+        cands = [v for v in cands if v.get("n_history") == n_history]
+    elif len(cands) > 1:
+        cands = [v for v in cands if v.get("n_history") in (4, None)] or cands
+    return max(cands, key=lambda v: v["n_episodes"]) if cands else None
+
+
+def policy_tables(policy: list[tuple[Path, dict[str, Any]]]) -> list[str]:
+    if not policy:
+        return ["_No `uva-eval policy` results found._", ""]
+    idx = _policy_index(policy)
+    rows = [d for _, d in policy]
+    methods = _methods(rows)
+    md = [
+        "### Policy learning in simulation (mean score; paper Table 1)",
+        "",
+        "Ours: mean of the per-episode max coverage score in MJX over the evaluated seeds, 95 % interval "
+        "(normal approximation), n = episodes. Paper numbers in parentheses.",
+        "",
+        "| method | PushT | PushT-M |",
+        "| --- | --- | --- |",
+    ]
+    for m in sorted(set(methods) | set(PAPER_POLICY), key=lambda x: (METHOD_ORDER + [x]).index(x)):
+        cells = []
+        for task in ("pusht", "pusht_m"):
+            ours = _pick(idx, m, task)
+            paper = PAPER_POLICY.get(m, {}).get(task)
+            cells.append(f"{_cell(ours)} ({_fmt(paper)})" if ours else f"– ({_fmt(paper)})")
+        md.append(f"| {m} | " + " | ".join(cells) + " |")
+    md.append("")
+
+    if any(k[3] != "none" for k in idx):
+        md += [
+            "### Visual disturbances on PushT (mean score; paper Table 4)",
+            "",
+            "| method | " + " | ".join(DISTURB_NAMES[d] for d in DISTURBANCES) + " |",
+            "| --- |" + " --- |" * len(DISTURBANCES),
+        ]
+        for m in sorted(set(methods) | set(PAPER_DISTURB), key=lambda x: (METHOD_ORDER + [x]).index(x)):
+            cells = []
+            for dist in DISTURBANCES:
+                ours = _pick(idx, m, "pusht", disturbance=dist)
+                paper = PAPER_DISTURB.get(m, {}).get(dist)
+                cells.append(f"{_fmt(ours['mean_score']) if ours else '–'} ({_fmt(paper)})")
+            md.append(f"| {m} | " + " | ".join(cells) + " |")
+        md.append("")
+
+    hist = sorted({k[4] for k in idx if k[1] == "pusht_m" and k[4] is not None})
+    if len(hist) > 1:
+        md += [
+            "### Robustness to history length on PushT-M (mean score; paper Fig. 7, no numbers given)",
+            "",
+            "| method | " + " | ".join(f"h={h}" for h in hist) + " |",
+            "| --- |" + " --- |" * len(hist),
+        ]
+        for m in methods:
+            cells = [_fmt((_pick(idx, m, "pusht_m", n_history=h) or {}).get("mean_score")) for h in hist]
+            md.append(f"| {m} | " + " | ".join(cells) + " |")
+        md.append("")
+
+    pairs = [
+        (m, t) for m in methods for t in ("pusht", "pusht_m") if _pick(idx, m, t, "mjx") and _pick(idx, m, t, "gym")
+    ]
+    if pairs:
+        md += [
+            "### Cross-simulator check (same policy, MJX vs gym-pusht 0.1.8)",
+            "",
+            "| method | task | MJX | gym-pusht | gym − MJX |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for m, t in pairs:
+            a, b = _pick(idx, m, t, "mjx"), _pick(idx, m, t, "gym")
+            md.append(f"| {m} | {t} | {_cell(a)} | {_cell(b)} | {b['mean_score'] - a['mean_score']:+.2f} |")
+        md.append("")
+    return md
+
+
+def mpc_table(mpc: list[tuple[Path, dict[str, Any]]]) -> list[str]:
+    md = ["### Forward dynamics as a planner: two-block pushing (success rate; paper Table 6)", ""]
+    if not mpc:
+        return md + ["_No `uva-eval mpc` results found._", ""]
+    _, d = max(mpc, key=lambda x: x[0].stat().st_mtime)
+    cols = ["R-R", "R-G", "G-R", "G-G", "avg"]
+    md += [
+        f"Ours: {d.get('episodes', '?')} episodes per assignment, K={d.get('proposals', '?')} proposals, "
+        f"{d.get('execute', '?')} steps executed per plan. Paper numbers in parentheses.",
+        "",
+        "| method | " + " | ".join(cols) + " |",
+        "| --- |" + " --- |" * len(cols),
+    ]
+    table = d.get("table", {})
+    for name, row in table.items():
+        paper = PAPER_MPC.get(name, {})
+        md.append(f"| {name} | " + " | ".join(f"{_fmt(row.get(c))} ({_fmt(paper.get(c))})" for c in cols) + " |")
+    md.append("")
+    return md
+
+
+def inverse_table(inv: list[tuple[Path, dict[str, Any]]]) -> list[str]:
+    md = ["### Inverse dynamics (action L2 on held-out windows)", ""]
+    if not inv:
+        return md + ["_No `uva-eval inverse` results found._", ""]
+    _, d = max(inv, key=lambda x: x[0].stat().st_mtime)
+    md += [
+        f"Units: {d.get('units', 'env units')}; {d.get('n_windows', '?')} windows. The paper's table is on "
+        "UMI (cm / degrees: UVA 0.75 cm, UniPi inverse dynamics 1.92 cm), not comparable in units.",
+        "",
+        "| predictor | L2 | 95 % interval |",
+        "| --- | --- | --- |",
+    ]
+    for name, row in d.get("rows", {}).items():
+        lo, hi = row.get("ci95", [None, None])
+        md.append(f"| {name} | {_fmt(row.get('l2'), 2)} | [{_fmt(lo)}, {_fmt(hi)}] |")
+    md.append("")
+    return md
+
+
+def video_table(vid: list[tuple[Path, dict[str, Any]]]) -> list[str]:
+    md = ["### Video generation (FVD, PSNR, SSIM on held-out windows; paper Table 5)", ""]
+    if not vid:
+        return md + ["_No `uva-eval video` results found._", ""]
+    _, d = max(vid, key=lambda x: x[0].stat().st_mtime)
+    md += [
+        f"{d.get('n_clips', '?')} clips; FVD features: {d.get('fvd_features', 'I3D')}. Paper (Libero10 FVD): "
+        "UVA 1 step 89.36, 8 steps 51.10; UniPi 56.55 — a different dataset, for orientation only.",
+        "",
+        "| setting | FVD | FVD 95 % interval | PSNR | SSIM |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, row in d.get("rows", {}).items():
+        lo, hi = row.get("fvd_ci95", [None, None])
+        md.append(
+            f"| {name} | {_fmt(row.get('fvd'), 1)} | [{_fmt(lo, 1)}, {_fmt(hi, 1)}] | "
+            f"{_fmt(row.get('psnr'), 2)} | {_fmt(row.get('ssim'), 3)} |"
+        )
+    md.append("")
+    return md
+
+
+def runs_table(runs: list[tuple[Path, dict[str, Any]]]) -> list[str]:
+    if not runs:
+        return []
+    md = [
+        "### Training runs",
+        "",
+        "| run | config | steps | card | GPU-minutes | final loss |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for p, d in runs:
+        md.append(
+            f"| {p.parent.name} | `{d.get('config', '?')}` | {d.get('steps', '?')} | {d.get('device', '?')} | "
+            f"{_fmt(d.get('device_minutes'), 1)} | {_fmt(d.get('final_loss'), 4)} |"
+        )
+    md.append("")
+    return md
+
+
+def render(found: dict[str, list[tuple[Path, dict[str, Any]]]], roots: Sequence[str]) -> str:
+    md = [
+        BEGIN,
+        "",
+        "## Paper tables, ours beside the paper's (generated)",
+        "",
+        f"Generated by `python docs/make_results.py --runs {' '.join(roots)} --write docs/RESULTS.md`; "
+        "each row's command, card and seeds are in the JSON it came from.",
+        "",
+    ]
+    md += runs_table(found["run"])
+    md += policy_tables(found["policy"])
+    md += mpc_table(found["mpc"])
+    md += inverse_table(found["inverse"])
+    md += video_table(found["video"])
+    md.append(END)
+    return "\n".join(md) + "\n"
+
+
+def write_section(path: Path, section: str) -> None:
+    text = path.read_text() if path.exists() else ""
+    if BEGIN in text and END in text:
+        head, rest = text.split(BEGIN, 1)
+        tail = rest.split(END, 1)[1].lstrip("\n")
+        text = head + section + tail
+    else:
+        text = text.rstrip("\n") + "\n\n" + section
+    path.write_text(text)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", nargs="+", required=True, help="directories holding uva-eval / uva-train outputs")
+    p.add_argument("--write", default=None, help="replace the generated section of this markdown file")
+    a = p.parse_args(argv)
+    section = render(collect(a.runs), a.runs)
+    if a.write:
+        write_section(Path(a.write), section)
+        print(f"wrote the generated section of {a.write}")
+    else:
+        print(section)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

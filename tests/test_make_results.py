@@ -1,0 +1,74 @@
+"""docs/make_results.py: result JSONs anywhere under the run dirs -> the paper tables, ours beside
+the paper's, written between the markers of a markdown file (idempotent)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _mod():
+    spec = importlib.util.spec_from_file_location("make_results", ROOT / "docs" / "make_results.py")
+    m = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(m)
+    return m
+
+
+def _summary(d: Path, **kw) -> None:
+    d.mkdir(parents=True)
+    s = dict(
+        n_episodes=50,
+        mean_score=0.5,
+        mean_score_ci95=[0.4, 0.6],
+        success_rate=0.3,
+        task="pusht",
+        backend="mjx",
+        disturbance="none",
+        method="UVA",
+        n_history=4,
+    )
+    s.update(kw)
+    (d / "summary.json").write_text(json.dumps(s))
+
+
+def test_tables_from_run_dirs(tmp_path):
+    mr = _mod()
+    runs = tmp_path / "runs"
+    _summary(runs / "uva" / "pusht", mean_score=0.81)
+    _summary(runs / "uva" / "pusht_gym", backend="gym", mean_score=0.77, n_episodes=10)
+    _summary(runs / "uva" / "pusht_m", task="pusht_m", mean_score=0.6)
+    _summary(runs / "uva" / "h8", task="pusht_m", mean_score=0.55, n_history=8)
+    _summary(runs / "dp" / "pusht", method="DP-C", mean_score=0.7)
+    _summary(runs / "uva" / "bg", disturbance="background", mean_score=0.2)
+    (runs / "junk.json").write_text("{not json")
+    (runs / "mpc").mkdir()
+    (runs / "mpc" / "mpc.json").write_text(
+        json.dumps(
+            {
+                "episodes": 10,
+                "proposals": 100,
+                "execute": 6,
+                "table": {"base (DP-C)": {"R-R": 0.1, "R-G": 0.2, "G-R": 0.3, "G-G": 0.4, "avg": 0.25}},
+            }
+        )
+    )
+    md = mr.render(mr.collect([runs]), [str(runs)])
+    lines = md.splitlines()
+    uva = next(x for x in lines if x.startswith("| UVA |"))
+    assert "**0.81** [0.40, 0.60] (n=50) (0.98)" in uva and "**0.60**" in uva and "(0.88)" in uva
+    assert next(x for x in lines if x.startswith("| DP-C |")).count("**0.70**") == 1
+    assert "UniPi" in md  # paper-only rows stay, with "–" for ours
+    assert "| UVA | pusht |" in md and "-0.04 |" in md  # cross-simulator gym − MJX
+    assert "h=4 | h=8" in md and "| UVA | 0.60 | 0.55 |" in md  # history sweep
+    assert "| UVA | 0.81 (0.98) | 0.20 (0.35) |" in md  # disturbances: normal, bg color
+    assert "| base (DP-C) | 0.10 (0.20) |" in md
+
+    out = tmp_path / "RESULTS.md"
+    out.write_text("# Results\n\nhand-written text\n")
+    mr.main(["--runs", str(runs), "--write", str(out)])
+    mr.main(["--runs", str(runs), "--write", str(out)])  # replaces, does not duplicate
+    text = out.read_text()
+    assert text.count(mr.BEGIN) == 1 and text.startswith("# Results\n\nhand-written text")
