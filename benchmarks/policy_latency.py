@@ -122,6 +122,59 @@ def time_video(model: UVA, params, obs: dict, iters: int, reps: int, warmup: int
     return {**stats(ts), "compile_s": compile_s}
 
 
+def _timed(fn, args, reps: int) -> dict:
+    jax.block_until_ready(fn(*args))  # compile
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return stats(ts)
+
+
+def breakdown(model: UVA, params, b: int, steps_list: list[int], reps: int) -> list[dict]:
+    """Where a policy call's time goes, each part its own jitted program on device-resident
+    inputs (no host transfer): VAE encode of the history, the trunk pass, the action head's
+    aggregation, the diffusion loop at each step count, and one denoiser evaluation."""
+    import jax.numpy as jnp
+
+    cfg = model.config
+    s = cfg.image_size
+    frames = jnp.asarray(np.random.default_rng(1).integers(0, 256, (b, cfg.n_history, s, s, 3), np.uint8))
+    key = jax.random.key(0)
+    encode = jax.jit(lambda p, f, k: model._history_tokens(p, {"history_frames": f}, k))
+    hist = encode(params, frames, key)
+
+    def trunk(p, h):
+        net = model._net(p)
+        fut = jnp.zeros((h.shape[0], cfg.n_future) + h.shape[2:], h.dtype)
+        return net.trunk(model._trunk_inputs({}, fut, h, future_keep=False, history_real=True))
+
+    trunk_j = jax.jit(trunk)
+    z = trunk_j(params, hist)
+    agg = jax.jit(lambda p, zz: model._net(p).action_head.agg(zz).reshape(b * cfg.n_actions, -1))
+    cond = agg(params, z)
+
+    def one_eval(p, c):
+        net = model._net(p).action_head.net
+        x = jnp.zeros((c.shape[0], net.in_channels), jnp.float32)
+        return model._head_fn(net, c)(x, jnp.zeros((c.shape[0],), jnp.int32))
+
+    rows = [
+        {"part": "vae_encode", **_timed(encode, (params, frames, key), reps)},
+        {"part": "trunk", **_timed(trunk_j, (params, hist), reps)},
+        {"part": "action_agg", **_timed(agg, (params, z), reps)},
+        {"part": "head_eval_x1", **_timed(jax.jit(one_eval), (params, cond), reps)},
+    ]
+    for n in steps_list:
+        loop = jax.jit(
+            lambda p, zz, k, n=n: model._actions_from_z(model._net(p), zz, None, k, n, None)  # noqa: B023
+        )
+        rows.append({"part": f"action_loop_{n}", **_timed(loop, (params, z, key), reps)})
+    return rows
+
+
 def csv(text: str, cast=str) -> list:
     return [cast(x.strip()) for x in text.split(",") if x.strip()]
 
@@ -142,6 +195,7 @@ def main(argv=None) -> int:
     p.add_argument("--compilation-cache", default=None, help="persistent XLA cache dir (compile_s then shows hits)")
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     p.add_argument("--profile", default=None, help="write a jax.profiler trace of a few policy calls here")
+    p.add_argument("--breakdown", action="store_true", help="time the parts of a B=1 policy call separately")
     args = p.parse_args(argv)
 
     if args.compilation_cache:
@@ -188,6 +242,10 @@ def main(argv=None) -> int:
                         profiled = True
                         print(f"  profiler trace -> {args.profile}", file=sys.stderr)
                 del pol
+            if args.breakdown:
+                for r in breakdown(model, params, 1, csv(args.steps, int), args.reps):
+                    rows.append({**common, "what": "part:" + r.pop("part"), "batch": 1, "steps": "", **r})
+                    print(f"  {rows[-1]}", file=sys.stderr)
             if not args.no_video and cfg.predict_video:
                 b, s = args.video_batch, cfg.image_size
                 obs = {"history_frames": jax.numpy.asarray(rng.integers(0, 256, (b, cfg.n_history, s, s, 3), np.uint8))}
@@ -206,12 +264,12 @@ def main(argv=None) -> int:
                     print(f"  {rows[-1]}", file=sys.stderr)
 
     print(f"device: {device} | jax {jax.__version__} | reps {args.reps} | random weights")
-    head = f"{'config':<7}{'dtype':<6}{'what':<11}{'B':>4}{'steps':>7}{'iters':>6}"
+    head = f"{'config':<7}{'dtype':<6}{'what':<19}{'B':>4}{'steps':>7}{'iters':>6}"
     print(head + f"{'median ms':>11}{'p90 ms':>9}{'min ms':>9}{'compile s':>11}{'new fr':>7}")
     for r in rows:
         print(
-            f"{r['config']:<7}{r['dtype']:<6}{r['what']:<11}{r['batch']:>4}{r['steps']!s:>7}{r.get('iters', ''):>6}"
-            f"{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['min_ms']:>9.2f}{r['compile_s']:>11.1f}"
+            f"{r['config']:<7}{r['dtype']:<6}{r['what']:<19}{r['batch']:>4}{r['steps']!s:>7}{r.get('iters', ''):>6}"
+            f"{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['min_ms']:>9.2f}{r.get('compile_s', 0.0):>11.1f}"
             f"{r.get('encoded_frames', ''):>7}"
         )
     if args.json:

@@ -35,7 +35,7 @@ case $stage in
     run official ${T_OFFICIAL:-200} python benchmarks/official/policy_latency.py --repo .official/unified_video_action \
       --json "$OUT/official_latency.json"
     run ours ${T_OURS:-330} python benchmarks/policy_latency.py --configs ${CONFIGS:-paper,small} \
-      --dtypes ${DTYPES:-bf16,fp32} --json "$OUT/policy_latency.json" ${EXTRA:-}
+      --dtypes ${DTYPES:-bf16,fp32} --breakdown --json "$OUT/policy_latency.json" ${EXTRA:-}
     ;;
   *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac
