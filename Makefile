@@ -16,8 +16,8 @@ $(STAMP): constraints.txt setup.cfg
 install: $(STAMP)
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check uva_jax configs launch data_pipelines tests benchmarks
-	$(VENV)/bin/ruff format --check uva_jax configs launch data_pipelines tests benchmarks
+	$(VENV)/bin/ruff check uva_jax configs launch data_pipelines tests benchmarks docs
+	$(VENV)/bin/ruff format --check uva_jax configs launch data_pipelines tests benchmarks docs
 
 test: $(STAMP)
 	@set +e; $(PY) -m pytest -q -n 2 --dist loadfile $(PYTEST_ARGS) tests; rc=$$?; \

@@ -8,8 +8,8 @@ classified by its fields, so the layout of the run directories is free:
 * ``uva-eval policy`` -> ``summary.json`` (``method``, ``task``, ``backend``, ``disturbance``,
   ``n_history``, ``mean_score``, ``success_rate`` ...): the policy-learning, visual-disturbance,
   history-length and cross-simulator tables;
-* ``uva-eval mpc`` -> ``mpc.json``; ``uva-eval inverse`` -> ``inverse.json``; ``uva-eval video`` ->
-  ``video.json``; ``uva-train`` workdirs -> ``run_info.json`` (card, steps, GPU-minutes).
+* ``uva-eval mpc`` -> ``mpc_table.json``; ``uva-eval inverse`` -> ``inverse.json``; ``uva-eval
+  video`` -> ``video.json``; ``uva-train`` workdirs -> ``run_info.json`` (card, steps, GPU-minutes).
 
 Each table puts the paper's numbers beside ours. Without ``--write`` the markdown is printed; with
 it, the text between ``<!-- BEGIN GENERATED: paper-tables -->`` and ``<!-- END GENERATED:
@@ -45,11 +45,6 @@ PAPER_DISTURB = {
     "UniPi": {"none": 0.42, "background": 0.31, "distractors": 0.36, "goal_color": 0.40},
     "UVA": {"none": 0.98, "background": 0.35, "distractors": 0.31, "goal_color": 0.64},
 }
-PAPER_MPC = {
-    "base (DP-C)": {"R-R": 0.20, "R-G": 0.50, "G-R": 0.60, "G-G": 0.20, "avg": 0.38},
-    "base + UVA": {"R-R": 0.80, "R-G": 0.70, "G-R": 0.50, "G-G": 0.40, "avg": 0.60},
-    "base + GT dynamics": {"R-R": 0.80, "R-G": 0.80, "G-R": 0.70, "G-G": 0.70, "avg": 0.75},
-}
 PAPER_FVD = {
     "UniPi": {"Libero10": 56.55, "CupArrange": 71.37},
     "UVA (1 step)": {"Libero10": 89.36},
@@ -79,7 +74,7 @@ def collect(roots: Iterable[str | Path]) -> dict[str, list[tuple[Path, dict[str,
         for p in sorted(root.rglob("*.json")):
             kind = {
                 "summary.json": "policy",
-                "mpc.json": "mpc",
+                "mpc_table.json": "mpc",
                 "inverse.json": "inverse",
                 "video.json": "video",
                 "run_info.json": "run",
@@ -207,20 +202,33 @@ def mpc_table(mpc: list[tuple[Path, dict[str, Any]]]) -> list[str]:
     if not mpc:
         return md + ["_No `uva-eval mpc` results found._", ""]
     _, d = max(mpc, key=lambda x: x[0].stat().st_mtime)
-    cols = ["R-R", "R-G", "G-R", "G-G", "avg"]
+    st = d.get("settings", {})
+    cols = list(st.get("specs", ["R-R", "R-G", "G-R", "G-G"])) + ["avg"]
     md += [
-        f"Ours: {d.get('episodes', '?')} episodes per assignment, K={d.get('proposals', '?')} proposals, "
-        f"{d.get('execute', '?')} steps executed per plan. Paper numbers in parentheses.",
+        f"Ours: {st.get('episodes_per_assignment', '?')} episodes per assignment, K={st.get('proposals', '?')} "
+        f"proposals, {st.get('execute', '?')} steps executed per plan. Paper numbers (DP-C as the base) in "
+        "parentheses.",
         "",
         "| method | " + " | ".join(cols) + " |",
         "| --- |" + " --- |" * len(cols),
     ]
-    table = d.get("table", {})
-    for name, row in table.items():
-        paper = PAPER_MPC.get(name, {})
-        md.append(f"| {name} | " + " | ".join(f"{_fmt(row.get(c))} ({_fmt(paper.get(c))})" for c in cols) + " |")
+    labels = {"base": "base policy", "base+uva": "base + UVA dynamics", "base+gt": "base + GT simulator"}
+    for name, row in d.get("table", {}).items():
+        paper = d.get("paper", {}).get(name, {})
+        md.append(
+            f"| {labels.get(name, name)} | "
+            + " | ".join(f"{_fmt(row.get(c))} ({_fmt(paper.get(c))})" for c in cols)
+            + " |"
+        )
     md.append("")
     return md
+
+
+def _ci(row: dict[str, Any], key: str, nd: int) -> str:
+    if row.get(key) is None:
+        return "–"
+    lo, hi = row.get(f"{key}_ci95", [None, None])
+    return f"{row[key]:.{nd}f}" + (f" [{lo:.{nd}f}, {hi:.{nd}f}]" if lo is not None else "")
 
 
 def inverse_table(inv: list[tuple[Path, dict[str, Any]]]) -> list[str]:
@@ -229,15 +237,15 @@ def inverse_table(inv: list[tuple[Path, dict[str, Any]]]) -> list[str]:
         return md + ["_No `uva-eval inverse` results found._", ""]
     _, d = max(inv, key=lambda x: x[0].stat().st_mtime)
     md += [
-        f"Units: {d.get('units', 'env units')}; {d.get('n_windows', '?')} windows. The paper's table is on "
+        f"Units: {d.get('action_units', 'env units')}; {d.get('n_windows', '?')} windows. The paper's table is on "
         "UMI (cm / degrees: UVA 0.75 cm, UniPi inverse dynamics 1.92 cm), not comparable in units.",
         "",
-        "| predictor | L2 | 95 % interval |",
+        "| predictor | inputs | L2 [95 % interval] |",
         "| --- | --- | --- |",
     ]
-    for name, row in d.get("rows", {}).items():
-        lo, hi = row.get("ci95", [None, None])
-        md.append(f"| {name} | {_fmt(row.get('l2'), 2)} | [{_fmt(lo)}, {_fmt(hi)}] |")
+    for row in d.get("rows", []):
+        r = {"l2": row.get("l2_mean"), "l2_ci95": row.get("ci95")}
+        md.append(f"| {row['name']} | {row.get('inputs', '')} | {_ci(r, 'l2', 2)} |")
     md.append("")
     return md
 
@@ -247,18 +255,18 @@ def video_table(vid: list[tuple[Path, dict[str, Any]]]) -> list[str]:
     if not vid:
         return md + ["_No `uva-eval video` results found._", ""]
     _, d = max(vid, key=lambda x: x[0].stat().st_mtime)
+    fvd = d.get("fvd", {})
     md += [
-        f"{d.get('n_clips', '?')} clips; FVD features: {d.get('fvd_features', 'I3D')}. Paper (Libero10 FVD): "
-        "UVA 1 step 89.36, 8 steps 51.10; UniPi 56.55 — a different dataset, for orientation only.",
+        f"{d.get('n_clips', '?')} clips; FVD: {fvd.get('features', 'off') if fvd.get('enabled') else 'off'}. "
+        "Paper (Libero10 FVD): UVA 1 step 89.36, 8 steps 51.10; UniPi 56.55 — another dataset, for orientation.",
         "",
-        "| setting | FVD | FVD 95 % interval | PSNR | SSIM |",
+        "| setting | FVD history+future | FVD future only | PSNR dB | SSIM |",
         "| --- | --- | --- | --- | --- |",
     ]
-    for name, row in d.get("rows", {}).items():
-        lo, hi = row.get("fvd_ci95", [None, None])
+    for row in d.get("rows", []):
         md.append(
-            f"| {name} | {_fmt(row.get('fvd'), 1)} | [{_fmt(lo, 1)}, {_fmt(hi, 1)}] | "
-            f"{_fmt(row.get('psnr'), 2)} | {_fmt(row.get('ssim'), 3)} |"
+            f"| {row['name']} | {_ci(row, 'fvd', 1)} | {_ci(row, 'fvd_future', 1)} | {_ci(row, 'psnr', 2)} | "
+            f"{_ci(row, 'ssim', 3)} |"
         )
     md.append("")
     return md

@@ -45,13 +45,26 @@ def test_tables_from_run_dirs(tmp_path):
     _summary(runs / "uva" / "bg", disturbance="background", mean_score=0.2)
     (runs / "junk.json").write_text("{not json")
     (runs / "mpc").mkdir()
-    (runs / "mpc" / "mpc.json").write_text(
+    (runs / "mpc" / "mpc_table.json").write_text(
         json.dumps(
             {
-                "episodes": 10,
-                "proposals": 100,
-                "execute": 6,
-                "table": {"base (DP-C)": {"R-R": 0.1, "R-G": 0.2, "G-R": 0.3, "G-G": 0.4, "avg": 0.25}},
+                "settings": {"episodes_per_assignment": 10, "proposals": 100, "execute": 6},
+                "table": {"base": {"R-R": 0.1, "R-G": 0.2, "G-R": 0.3, "G-G": 0.4, "avg": 0.25}},
+                "paper": {"base": {"R-R": 0.2, "R-G": 0.5, "G-R": 0.6, "G-G": 0.2, "avg": 0.38}},
+            }
+        )
+    )
+    (runs / "inv").mkdir()
+    (runs / "inv" / "inverse.json").write_text(
+        json.dumps({"action_units": "px", "n_windows": 64, "rows": [{"name": "UVA", "l2_mean": 3.5, "ci95": [3, 4]}]})
+    )
+    (runs / "vid").mkdir()
+    (runs / "vid" / "video.json").write_text(
+        json.dumps(
+            {
+                "n_clips": 256,
+                "fvd": {"enabled": True, "features": "logits"},
+                "rows": [{"name": "K=8", "fvd": 40.0, "fvd_ci95": [30.0, 50.0], "psnr": 25.0, "psnr_ci95": [24, 26]}],
             }
         )
     )
@@ -64,7 +77,10 @@ def test_tables_from_run_dirs(tmp_path):
     assert "| UVA | pusht |" in md and "-0.04 |" in md  # cross-simulator gym − MJX
     assert "h=4 | h=8" in md and "| UVA | 0.60 | 0.55 |" in md  # history sweep
     assert "| UVA | 0.81 (0.98) | 0.20 (0.35) |" in md  # disturbances: normal, bg color
-    assert "| base (DP-C) | 0.10 (0.20) |" in md
+    assert "| base policy | 0.10 (0.20) | 0.20 (0.50) |" in md
+
+    assert "| UVA |  | 3.50 [3.00, 4.00] |" in md
+    assert "| K=8 | 40.0 [30.0, 50.0] | – | 25.00 [24.00, 26.00] | – |" in md
 
     out = tmp_path / "RESULTS.md"
     out.write_text("# Results\n\nhand-written text\n")

@@ -11,10 +11,11 @@ import importlib.util
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import ml_collections as mlc
 
-from uva_jax.config import UVAConfig, uva_config_from_dict
+from uva_jax.config import UVAConfig
 
 
 def load_config(spec: str, overrides: Sequence[str] = ()) -> mlc.ConfigDict:
@@ -84,8 +85,12 @@ def apply_override(cfg: mlc.ConfigDict, override: str) -> None:
         raise ValueError(f"override {override!r}: {e}") from e
 
 
-def model_config(cfg: mlc.ConfigDict) -> UVAConfig:
-    """The frozen model dataclass of a loaded experiment config (``cfg.model``)."""
+def model_config(cfg: mlc.ConfigDict) -> UVAConfig | Any:
+    """The frozen model dataclass of a loaded experiment config (``cfg.model``): a
+    :class:`UVAConfig`, or the config of the model that ``model.name`` selects
+    (:mod:`uva_jax.models.registry`, e.g. ``"dp_cnn"`` -> ``DPConfig``)."""
     if "model" not in cfg:
         raise KeyError("config has no 'model' section")
-    return uva_config_from_dict(cfg.model.to_dict())
+    from uva_jax.models.registry import config_from_dict  # lazy: the registry imports no model code eagerly
+
+    return config_from_dict(cfg.model.to_dict())

@@ -16,6 +16,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 
+def default_method_name(model) -> str:
+    """The row name of a model in the results tables: ``DP-C``, ``UVA-action`` or ``UVA``."""
+    if "Diffusion" in type(model).__name__:
+        return "DP-C"
+    return "UVA" if getattr(model.config, "predict_video", True) else "UVA-action"
+
+
 def _policy_cmd(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
@@ -66,6 +73,8 @@ def _policy_cmd(args: argparse.Namespace) -> int:
         disturbance=args.disturbance,
         seeds=[seeds[0], seeds[-1]],
         action_steps=pol.num_steps,
+        method=args.method or default_method_name(pol.model),
+        n_history=int(getattr(pol.model.config, "n_history", 0) or pol.n_obs_steps),
     )
     (out / "summary.json").write_text(json.dumps(s, indent=2))
     lo, hi = s["success_ci95"]
@@ -75,6 +84,136 @@ def _policy_cmd(args: argparse.Namespace) -> int:
         f"{s['success_rate']:>9.3f}  [{lo:.3f}, {hi:.3f}]"
     )
     print(f"wrote {out}/summary.json, per_seed.json and {len(res.videos)} rollout video(s)")
+    return 0
+
+
+def _inverse_cmd(args: argparse.Namespace) -> int:
+    from uva_jax.evaluation import heldout
+    from uva_jax.evaluation.inverse_dynamics import evaluate_inverse, format_table
+
+    res = evaluate_inverse(
+        args.checkpoint,
+        args.data,
+        split=args.split,
+        windows=args.windows or None,
+        baseline_steps=args.baseline_steps,
+        baseline_batch=args.baseline_batch,
+        baseline_lr=args.baseline_lr,
+        batch=args.batch,
+        num_steps=args.num_steps,
+        seed=args.seed,
+        n_boot=args.n_boot,
+        progress=not args.no_progress,
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = format_table(res)
+    heldout.write_json(out / "inverse.json", res)
+    (out / "inverse.md").write_text(table + "\n")
+    print(table)
+    print(f"wrote {out}/inverse.json and inverse.md")
+    return 0
+
+
+def _video_cmd(args: argparse.Namespace) -> int:
+    from uva_jax.evaluation import heldout
+    from uva_jax.evaluation.video_eval import evaluate_video, format_table
+
+    iters = [int(k) for k in str(args.iters).split(",") if k.strip()]
+    if not iters or min(iters) < 1:
+        raise SystemExit(f"uva-eval video: --iters must be positive integers, got {args.iters!r}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = evaluate_video(
+        args.checkpoint,
+        args.data,
+        split=args.split,
+        clips=args.clips or None,
+        iters=iters,
+        batch=args.batch,
+        num_steps=args.num_steps,
+        fvd=args.fvd == "on",
+        fvd_clips=["history+future", "future"] if args.fvd_clips == "both" else [args.fvd_clips],
+        i3d_batch=args.i3d_batch,
+        strip=args.strip,
+        out=out,
+        seed=args.seed,
+        n_boot=args.n_boot,
+        progress=not args.no_progress,
+    )
+    table = format_table(res)
+    heldout.write_json(out / "video.json", res)
+    (out / "video.md").write_text(table + "\n")
+    print(table)
+    print(f"wrote {out}/video.json, video.md" + (" and strip.png / strip.gif" if res["files"] else ""))
+    return 0
+
+
+def _mpc_cmd(args: argparse.Namespace) -> int:
+    """Two-block forward-dynamics planning: the paper's block-pushing table (``evaluation.mpc``)."""
+    from uva_jax.evaluation import mpc
+
+    if (args.base == "scripted") == bool(args.base_checkpoint):
+        raise SystemExit("uva-eval mpc: give exactly one of --base scripted and --base-checkpoint DIR")
+    dyn = args.dynamics or ("both" if args.dynamics_checkpoint else "gt")
+    if dyn in ("both", "uva") and not args.dynamics_checkpoint:
+        raise SystemExit(f"uva-eval mpc: --dynamics {dyn} needs --dynamics-checkpoint DIR")
+    if args.base == "scripted":
+        base = mpc.scripted_sampler(noise=args.noise, seed=args.seed)
+        base_name = "scripted two-block expert (random assignment)"
+    else:
+        from uva_jax.models.uva import UVA
+        from uva_jax.serving.policy import Policy
+
+        overrides = {} if args.base_num_steps is None else {"num_steps": args.base_num_steps}
+        pol = Policy.from_checkpoint(args.base_checkpoint, **overrides)
+        if isinstance(pol.model, UVA):
+            base = mpc.uva_sampler(pol, max_batch=args.max_batch)
+        else:
+            base = mpc.policy_sampler(pol.runner_policy(), pol.n_obs_steps)
+        base_name = str(args.base_checkpoint)
+    uva = None
+    if dyn in ("both", "uva"):
+        model, params, normalizers, window = mpc.load_uva(args.dynamics_checkpoint)
+        missing = {"n_obs_steps", "frame_stride", "frame_offset"} - set(window)
+        if missing:
+            raise SystemExit(f"uva-eval mpc: the dynamics checkpoint's config has no data.{sorted(missing)}")
+        uva = mpc.uva_dynamics(
+            model,
+            params,
+            normalizers,
+            n_obs_steps=window["n_obs_steps"],
+            frame_stride=window["frame_stride"],
+            frame_offset=window["frame_offset"],
+            num_iters=args.num_iters,
+            num_steps=args.num_steps,
+            max_batch=args.max_batch,
+        )
+    res = mpc.evaluate_table(
+        base,
+        uva=uva,
+        gt=dyn in ("both", "gt"),
+        episodes=args.episodes,
+        seed_start=args.seed_start,
+        proposals=args.proposals,
+        execute=args.execute,
+        max_steps=args.max_steps,
+        seed=args.seed,
+        reward_config=mpc.RewardConfig(other_weight=args.other_weight),
+        videos=args.videos,
+        out_dir=args.out if args.videos else None,
+        progress=not args.no_progress,
+    )
+    res["settings"].update(
+        base=base_name, dynamics_checkpoint=str(args.dynamics_checkpoint or ""), dynamics=dyn, noise=args.noise
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "mpc_table.json").write_text(json.dumps(res, indent=2))
+    table = mpc.format_table(res)
+    (out / "mpc_table.md").write_text(table + "\n")
+    print(table)
+    print(f"wrote {out}/mpc_table.json and mpc_table.md")
     return 0
 
 
@@ -94,10 +233,77 @@ def main(argv: Sequence[str] | None = None) -> int:
     q.add_argument("--videos", type=int, default=4, help="rollout videos of the first k episodes")
     q.add_argument("--seed", type=int, default=0, help="policy sampling seed")
     q.add_argument("--out", default="eval_out")
+    q.add_argument("--method", default=None, help="name in the results tables (default: from the checkpoint)")
     q.add_argument("--no-progress", action="store_true")
+    v = sub.add_parser("inverse", help="inverse dynamics on held-out windows: action L2 vs baselines")
+    v.add_argument("--checkpoint", required=True, help="a checkpoints/ dir (uva-train) or a step dir")
+    v.add_argument("--data", default=None, help="dataset dir (default: the checkpoint config's data.path)")
+    v.add_argument("--split", default=None, help="held-out split (default: the config's data.val_split)")
+    v.add_argument("--windows", type=int, default=256, help="random held-out windows (0: all)")
+    v.add_argument("--baseline-steps", type=int, default=2000, help="two-frame IDM training steps (0: skip)")
+    v.add_argument("--baseline-batch", type=int, default=64)
+    v.add_argument("--baseline-lr", type=float, default=1e-3)
+    v.add_argument("--batch", type=int, default=32, help="UVA inference batch")
+    v.add_argument("--num-steps", default=None, help="action diffusion steps (default: the config's)")
+    v.add_argument("--n-boot", type=int, default=1000)
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--out", default="eval_inverse")
+    v.add_argument("--no-progress", action="store_true")
+    v = sub.add_parser("video", help="video generation on held-out windows: FVD / PSNR / SSIM")
+    v.add_argument("--checkpoint", required=True, help="a checkpoints/ dir (uva-train) or a step dir")
+    v.add_argument("--data", default=None, help="dataset dir (default: the checkpoint config's data.path)")
+    v.add_argument("--split", default=None, help="held-out split (default: the config's data.val_split)")
+    v.add_argument("--clips", type=int, default=256, help="random held-out windows (0: all)")
+    v.add_argument("--iters", default="1,8", help="decoding iterations K, comma separated")
+    v.add_argument("--batch", type=int, default=16, help="generation batch")
+    v.add_argument("--num-steps", default=None, help="video diffusion steps (default: the config's)")
+    v.add_argument("--fvd", default="on", choices=["on", "off"], help="I3D FVD (slow on CPU)")
+    v.add_argument(
+        "--fvd-clips",
+        default="both",
+        choices=["both", "history+future", "future"],
+        help="FVD clips: real history + future frames, the future frames only (official UVA eval), or both",
+    )
+    v.add_argument("--i3d-batch", type=int, default=16)
+    v.add_argument("--strip", type=int, default=4, help="clips in strip.png / strip.gif (0: none)")
+    v.add_argument("--n-boot", type=int, default=1000)
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--out", default="eval_video")
+    v.add_argument("--no-progress", action="store_true")
+    m = sub.add_parser("mpc", help="two-block forward-dynamics planning (the paper's block-pushing table)")
+    m.add_argument("--base-checkpoint", default=None, help="base policy checkpoint (UVA or DP-C)")
+    m.add_argument("--base", default=None, choices=["scripted"], help="scripted: the noisy two-block expert")
+    m.add_argument("--dynamics-checkpoint", default=None, help="UVA checkpoint used as the forward-dynamics model")
+    m.add_argument(
+        "--dynamics",
+        default=None,
+        choices=["both", "uva", "gt"],
+        help="planners to run besides the base (default: both with --dynamics-checkpoint, else gt)",
+    )
+    m.add_argument("--episodes", type=int, default=10, help="episodes per assignment")
+    m.add_argument("--seed-start", type=int, default=0, help="scene seeds (the same for every assignment)")
+    m.add_argument("--proposals", type=int, default=100, help="sampled trajectories per step (K)")
+    m.add_argument("--execute", type=int, default=6, help="steps executed of the selected trajectory")
+    m.add_argument("--max-steps", type=int, default=300)
+    m.add_argument("--num-iters", type=int, default=None, help="video decoding iterations (default: the config's)")
+    m.add_argument("--num-steps", default=None, help="video diffusion steps of the dynamics model")
+    m.add_argument("--base-num-steps", default=None, help="action diffusion steps of the base policy")
+    m.add_argument("--max-batch", type=int, default=256, help="model rows per device batch")
+    m.add_argument("--noise", type=float, default=3.0, help="scripted base: expert target noise (px)")
+    m.add_argument("--other-weight", type=float, default=0.25, help="reward weight of the other block")
+    m.add_argument("--videos", type=int, default=0, help="rollout videos of the first k episodes per method")
+    m.add_argument("--seed", type=int, default=0, help="policy sampling seed")
+    m.add_argument("--out", default="eval_mpc")
+    m.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.cmd == "policy":
         return _policy_cmd(args)
+    if args.cmd == "inverse":
+        return _inverse_cmd(args)
+    if args.cmd == "video":
+        return _video_cmd(args)
+    if args.cmd == "mpc":
+        return _mpc_cmd(args)
     return 2
 
 

@@ -30,6 +30,33 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _dp_info(args: argparse.Namespace, mcfg) -> int:
+    """Shapes and parameter counts of the Diffusion Policy baseline (``model.name = "dp_cnn"``)."""
+    from uva_jax.models.registry import build_model
+    from uva_jax.utils.params import count
+
+    ab = build_model(mcfg).abstract_params()
+    counts = {"obs_encoder": count(ab["obs_encoder"]), "unet": count(ab["unet"])}
+    counts["trainable"] = counts["total"] = counts["obs_encoder"] + counts["unet"]
+    shapes = {
+        "observations": f"{mcfg.n_obs_steps} frames {mcfg.image_size}^2 (crop {mcfg.crop_size}) + agent_pos "
+        f"-> global cond {mcfg.global_cond_dim}",
+        "actions": f"horizon {mcfg.horizon} x {mcfg.act_dim}, executed from step {mcfg.action_offset}",
+        "unet": f"down_dims {list(mcfg.down_dims)}, kernel {mcfg.kernel_size}",
+        "diffusion": f"DDPM {mcfg.num_train_timesteps} train / {mcfg.num_inference_steps} inference steps",
+    }
+    if args.json:
+        print(json.dumps({"config": args.config, "shapes": shapes, "params": counts}, indent=2))
+        return 0
+    print(f"config: {args.config}  (dp_cnn)")
+    for k, v in shapes.items():
+        print(f"  {k:<12} {v}")
+    print(f"{'parameters':<26}{'count':>14}{'M':>10}")
+    for label, key in (("obs encoder", "obs_encoder"), ("unet", "unet"), ("total (trainable)", "total")):
+        print(f"{label:<26}{counts[key]:>14,}{counts[key] / 1e6:>10.2f}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args, overrides = build_parser().parse_known_args(argv)
     import jax
@@ -44,6 +71,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"uva-info: unknown arguments {bad}", file=sys.stderr)
         return 2
     mcfg = model_config(cfg)
+    if getattr(mcfg, "name", "uva") == "dp_cnn":
+        return _dp_info(args, mcfg)
     model = UVA(mcfg)
     counts = group_counts(jax.eval_shape(model.init, jax.random.key(0)))
     shapes = {

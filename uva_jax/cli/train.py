@@ -40,19 +40,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         jax.distributed.initialize()
 
     from uva_jax.configs_io import load_config, model_config
-    from uva_jax.models.uva import UVA
+    from uva_jax.models.registry import build_model
     from uva_jax.training.trainer import train
 
     cfg = load_config(args.config, overrides)
     evaluators = []
     t = cfg.train
-    rollouts = cfg.model.predict_action and cfg.task in ("pusht", "pusht_m")
+    rollouts = cfg.model.get("predict_action", True) and cfg.task in ("pusht", "pusht_m")
     if int(t.get("eval_every", 0)) and not args.no_eval and rollouts:
         from uva_jax.evaluation.policies import rollout_evaluator
 
         evaluators.append(
             rollout_evaluator(
-                UVA(model_config(cfg)),
+                build_model(model_config(cfg)),
                 cfg.data,
                 task=cfg.task,
                 episodes=int(t.eval_episodes),

@@ -88,6 +88,8 @@ def _augment(cfg: AugmentConfig):
     def fn(w: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
         if "history_moments" in w:  # cached latents: augmentation = one of the cached variants
             return _select_variant(w, int(rng.integers(len(w["history_moments"]))))
+        if "future_frames" not in w:  # history-only windows
+            return {**w, "history_frames": augment_clip(w["history_frames"], rng, cfg)}
         clip = np.concatenate([w["history_frames"], w["future_frames"]], 0)
         clip = augment_clip(clip, rng, cfg)
         n = len(w["history_frames"])

@@ -28,8 +28,11 @@ class WindowSpec:
     n_future: int = 4
     n_actions: int = 16
     shift_action: bool = True
+    action_offset: int | None = None  # window step of the first action; None: from the frames (shift_action)
 
     def __post_init__(self) -> None:
+        if self.action_offset is not None and self.action_offset < 0:
+            raise ValueError(f"WindowSpec: action_offset must be >= 0, got {self.action_offset}")
         last = self.frame_offset + (self.n_history + self.n_future - 1) * self.frame_stride
         if last >= self.horizon:
             raise ValueError(
@@ -54,6 +57,8 @@ class WindowSpec:
 
     @property
     def action_start(self) -> int:
+        if self.action_offset is not None:
+            return int(self.action_offset)
         last_hist = self.frame_offset + (self.n_history - 1) * self.frame_stride
         return last_hist if self.shift_action else last_hist + 1
 
@@ -74,6 +79,7 @@ class WindowSpec:
             n_future=model.n_future,
             n_actions=model.n_actions,
             shift_action=bool(data["shift_action"]),
+            action_offset=None if data.get("action_offset") is None else int(data["action_offset"]),
         )
 
 
@@ -106,7 +112,8 @@ def extract_window(episode: Mapping[str, Any], start: int, spec: WindowSpec) -> 
         out["future_moments"] = np.asarray(episode["moments"][:, fi[spec.n_history :]])
     else:
         out["history_frames"] = episode["frames"][fi[: spec.n_history]]
-        out["future_frames"] = episode["frames"][fi[spec.n_history :]]
+        if spec.n_future:  # history-only models (Diffusion Policy) have no future frames
+            out["future_frames"] = episode["frames"][fi[spec.n_history :]]
     if episode.get("actions") is not None:
         out["actions"] = episode["actions"][window_time_index(n, start, spec.action_indices)]
         out["has_actions"] = np.bool_(True)

@@ -3,7 +3,9 @@
 :func:`uva_policy` wraps ``UVA.sample_actions``: it picks the model's history frames out of the
 runner's observation history (the data config's ``frame_offset + k * frame_stride``, e.g. {3, 7,
 11, 15} of 16 for PushT, as the official ``process_data(eval=True)``), samples normalised actions in
-one jitted call and unnormalises them to env units.
+one jitted call and unnormalises them to env units. :func:`dp_policy` does the same for the
+Diffusion Policy baseline (``models.dp_cnn``: the last ``n_obs_steps`` frames + normalised
+``agent_pos``; the chunk from the current step, ``action_pred[:, To - 1:]``).
 """
 
 from __future__ import annotations
@@ -49,6 +51,32 @@ def uva_policy(
     return policy
 
 
+def dp_policy(
+    model: Any,
+    action_normalizer: Any,
+    agent_pos_normalizer: Any | None = None,
+    *,
+    num_steps: int | str | None = None,
+) -> Policy:
+    """Diffusion Policy (``models.dp_cnn``): the last ``n_obs_steps`` frames and ``agent_pos``
+    (normalised here) -> ``(N, horizon - n_obs_steps + 1, 2)`` env-unit actions, DP's
+    ``action_pred[:, To - 1:]`` (the runner executes the first ``n_action_steps`` of them)."""
+    cfg = model.config
+    if cfg.agent_pos_dim and agent_pos_normalizer is None:
+        raise ValueError("dp_policy: the model observes agent_pos but no 'agent_pos' normalizer was given")
+    sample = jax.jit(lambda p, o, k: model.sample_actions(p, o, k, num_steps=num_steps))
+    to = cfg.n_obs_steps
+
+    def policy(params, obs_history, key):
+        obs = {"history_frames": np.asarray(obs_history["pixels"])[:, -to:]}
+        if cfg.agent_pos_dim:
+            obs["agent_pos"] = agent_pos_normalizer.normalize(np.asarray(obs_history["agent_pos"])[:, -to:])
+        a = np.asarray(sample(params, obs, key))[:, cfg.action_offset :]
+        return action_normalizer.unnormalize(a)
+
+    return policy
+
+
 def rollout_evaluator(
     model: Any,
     data_cfg: Mapping[str, Any],
@@ -72,10 +100,11 @@ def rollout_evaluator(
     if task == "pusht_m":
         keys = jax.random.split(jax.random.key(seed_start), episodes)
         goals = np.asarray(jax.vmap(samplers.random_goal)(keys))
-    if int(data_cfg["n_action_steps"]) > model.config.n_actions:
+    is_dp = getattr(model.config, "name", "uva") == "dp_cnn"
+    chunk = model.config.n_actions - (model.config.action_offset if is_dp else 0)
+    if int(data_cfg["n_action_steps"]) > chunk:
         raise ValueError(
-            f"data.n_action_steps={data_cfg['n_action_steps']} exceeds the model's "
-            f"{model.config.n_actions} actions per chunk"
+            f"data.n_action_steps={data_cfg['n_action_steps']} exceeds the model's {chunk} actions per chunk"
         )
     backend = MJXBackend(make_pusht(task))
     rc = RunnerConfig(
@@ -87,14 +116,17 @@ def rollout_evaluator(
     )
 
     def run(step: int, params: Any, normalizers: Mapping[str, Any]) -> dict[str, float]:
-        pol = uva_policy(
-            model,
-            normalizers["action"],
-            n_obs_steps=rc.n_obs_steps,
-            frame_stride=int(data_cfg["frame_stride"]),
-            frame_offset=int(data_cfg["frame_offset"]),
-            num_steps=num_steps,
-        )
+        if is_dp:
+            pol = dp_policy(model, normalizers["action"], normalizers.get("agent_pos"), num_steps=num_steps)
+        else:
+            pol = uva_policy(
+                model,
+                normalizers["action"],
+                n_obs_steps=rc.n_obs_steps,
+                frame_stride=int(data_cfg["frame_stride"]),
+                frame_offset=int(data_cfg["frame_offset"]),
+                num_steps=num_steps,
+            )
         res = evaluate(backend, pol, params, init, jax.random.key(step), seeds=seeds, goals=goals, config=rc)
         if out_dir:
             res.write(f"{out_dir}/step_{step:08d}")

@@ -203,6 +203,8 @@ def export_checkpoint(
     meta = checkpoints.read_meta(checkpoint)
     if "model" not in meta or "normalizers" not in meta:
         raise ValueError(f"checkpoint {checkpoint}: meta has no 'model' / 'normalizers' (keys: {sorted(meta)})")
+    if meta["model"].get("name", "uva") != "uva":
+        raise ValueError(f"checkpoint {checkpoint}: export supports UVA only (model.name={meta['model']['name']!r})")
     model = UVA(uva_config_from_dict(meta["model"]))
     params = checkpoints.restore_params(checkpoint, target=model.abstract_params())
     window = window_from_config(meta.get("config", {}))

@@ -185,21 +185,27 @@ class Policy:
     def from_checkpoint(cls, path: str | os.PathLike, **overrides: Any) -> Policy:
         """A policy from a training checkpoint (a ``checkpoints/`` dir -> newest readable step, or a
         step dir): the model config, normalizers and observation window come from its meta; the
-        EMA params from its ``params`` item. ``overrides`` replace any constructor argument."""
-        from uva_jax.config import uva_config_from_dict
-        from uva_jax.models.uva import UVA
+        EMA params from its ``params`` item. ``overrides`` replace any constructor argument. A
+        Diffusion Policy checkpoint (``model.name = "dp_cnn"``) gives a
+        :class:`uva_jax.serving.dp_policy.DPPolicy`."""
+        from uva_jax.models.registry import build_model
         from uva_jax.training import checkpoints
 
         meta = checkpoints.read_meta(path)
         if "model" not in meta or "normalizers" not in meta:
             raise ValueError(f"checkpoint {path}: meta has no 'model' / 'normalizers' (keys: {sorted(meta)})")
-        model = overrides.pop("model", None) or UVA(uva_config_from_dict(meta["model"]))
+        model = overrides.pop("model", None) or build_model(meta["model"])  # by model.name (uva | dp_cnn)
         params = overrides.pop("params", None)
         if params is None:
             params = checkpoints.restore_params(path, target=model.abstract_params())
         normalizers = overrides.pop("normalizers", None) or meta["normalizers"]
         kw = window_from_config(meta.get("config", {}))
         kw.update(overrides)
+        if getattr(model.config, "name", "uva") == "dp_cnn":
+            from uva_jax.serving.dp_policy import DPPolicy
+
+            if not issubclass(cls, DPPolicy):
+                cls = DPPolicy
         return cls(model, params, normalizers, **kw)
 
     # ---- inference ---------------------------------------------------------------------------
@@ -339,6 +345,8 @@ class StreamingPolicy:
     def __init__(self, policy: Policy):
         self.policy = policy
         model = policy.model
+        if not hasattr(model, "encode_frames"):
+            raise ValueError(f"StreamingPolicy needs a UVA policy (caches VAE moments); got {type(model).__name__}")
         if model not in _ENCODERS:  # one jitted encoder per model, shared by its streaming policies
             _ENCODERS[model] = jax.jit(model.encode_frames)
         self._encode = _ENCODERS[model]

@@ -24,7 +24,7 @@ import numpy as np
 
 from uva_jax.config import TASK_MODES
 from uva_jax.configs_io import model_config
-from uva_jax.models.uva import UVA
+from uva_jax.models.registry import build_model
 from uva_jax.training import checkpoints, init_from, inputs, sharding
 from uva_jax.training.metrics import MetricWriter, peak_flops, step_flops
 from uva_jax.training.optim import EMAConfig, OptimConfig, lr_schedule, make_optimizer
@@ -64,7 +64,7 @@ class Setup:
         self.cfg = cfg
         t = cfg.train
         self.model_cfg = model_config(cfg)
-        self.model = UVA(self.model_cfg)
+        self.model = build_model(self.model_cfg)  # model.name: uva (default) | dp_cnn
         if mesh is None:
             n = int(t.mesh.get("num_devices", -1))
             devices = jax.devices() if n == -1 else jax.devices()[:n]
@@ -325,7 +325,8 @@ def _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at) -> dict[s
             if val and val_every and step % val_every == 0:
                 writer.write(step, _validate(setup, state, val), prefix="val")
             se = int(t.get("sample_every", 0))
-            if val and se and step % se == 0 and "history_frames" in val[0]:
+            video = getattr(setup.model_cfg, "predict_video", False)  # DP-C / UVA-action write no samples
+            if val and se and step % se == 0 and video and "history_frames" in val[0]:
                 _write_samples(setup, state.full_params(), val[0], step, wd / "samples", jax.random.key(step))
             ee = int(t.get("eval_every", 0))
             if evaluators and ee and step % ee == 0:
