@@ -114,7 +114,16 @@ def main() -> None:
         for inp in args.inputs.split(",")
     ]
     for c, d, dt, inp in combos:
-        r = bench(c, args.batch, args.steps, dt, inp, d)
+        try:
+            r = bench(c, args.batch, args.steps, dt, inp, d)
+        except Exception as e:  # e.g. out of memory: report it and go on with the other rows
+            print(
+                f"{c:<7}{d:<9}{dt:<10}{inp:<9}{args.batch:>4}  FAILED: {type(e).__name__}: {str(e)[:200]}", flush=True
+            )
+            rows.append(
+                {"config": c, "dispatch": d, "dtype": dt, "inputs": inp, "batch": args.batch, "error": str(e)[:500]}
+            )
+            continue
         rows.append(r)
         mfu = f"{r['mfu'] * 100:.1f}%" if r["mfu"] else "-"
         print(

@@ -6,6 +6,7 @@ deterministic / eval). That keeps modules plain pytrees of ``nnx.Param`` (tree-m
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -68,6 +69,14 @@ def gelu_exact(x: Array) -> Array:
     return jax.nn.gelu(x, approximate=False)
 
 
+def _dropout_attention(q: Array, k: Array, v: Array, key: Array, *, rate: float) -> Array:
+    """softmax(q k^T / sqrt(d)) with dropout on the probabilities, then @ v; (B, N, H, d) layout."""
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(q.shape[-1])
+    probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+    probs = dropout(probs, rate, key)
+    return jnp.einsum("bhqk,bkhd->bqhd", probs, v)
+
+
 class Attention(nnx.Module):
     """Multi-head self-attention with a fused qkv projection ([q; k; v] on the output axis)."""
 
@@ -85,11 +94,11 @@ class Attention(nnx.Module):
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         k_attn, k_proj = split_or_none(key, 2)
         if k_attn is not None and self.attn_drop > 0.0:
-            # Training: dropout on the attention probabilities (timm semantics).
-            logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(d // h)
-            probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
-            probs = dropout(probs, self.attn_drop, k_attn)
-            out = jnp.einsum("bhqk,bkhd->bqhd", probs, v)
+            # Training: dropout on the attention probabilities (timm semantics). Rematerialised:
+            # only q, k, v are kept for the backward pass, not the (B, heads, N, N) logits,
+            # probabilities and dropout mask (the paper model at B=32 would need ~4 GiB of those per
+            # block; torch's fused SDPA does not store them either).
+            out = jax.checkpoint(functools.partial(_dropout_attention, rate=self.attn_drop))(q, k, v, k_attn)
         else:
             # Eval: no attention dropout (the official timm 0.9.7 applies it at eval; we do not).
             out = jax.nn.dot_product_attention(q, k, v)
