@@ -45,8 +45,8 @@ def synthetic_batch(model_cfg, b: int, inputs: str, seed: int = 0) -> dict[str, 
     return out
 
 
-def bench(config: str, batch: int, steps: int, dtype: str, inputs: str, dispatch: str = "switch") -> dict:
-    cfg = load_config(f"configs/uva_pusht.py:{config}")
+def bench(config: str, batch: int, steps: int, dtype: str, inputs: str, dispatch: str = "switch", overrides=()) -> dict:
+    cfg = load_config(f"configs/uva_pusht.py:{config}", list(overrides))
     cfg.model.mode_dispatch = dispatch
     cfg.model.compute_dtype = dtype
     cfg.model.vae_dtype = dtype
@@ -100,6 +100,7 @@ def main() -> None:
     p.add_argument("--inputs", default="frames,latents")
     p.add_argument("--dispatch", default="switch", help="mode dispatch(es): switch,masked")
     p.add_argument("--json", default=None)
+    p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
     args = p.parse_args()
     dev = jax.devices()[0]
     print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()} | jax {jax.__version__}")
@@ -115,7 +116,7 @@ def main() -> None:
     ]
     for c, d, dt, inp in combos:
         try:
-            r = bench(c, args.batch, args.steps, dt, inp, d)
+            r = bench(c, args.batch, args.steps, dt, inp, d, args.set)
         except Exception as e:  # e.g. out of memory: report it and go on with the other rows
             print(
                 f"{c:<7}{d:<9}{dt:<10}{inp:<9}{args.batch:>4}  FAILED: {type(e).__name__}: {str(e)[:200]}", flush=True
