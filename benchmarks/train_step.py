@@ -5,8 +5,10 @@ parallel), from frames (VAE encoding in the step) and from latent-cache moments 
         [--dtypes float32,bfloat16] [--inputs frames,latents] [--json OUT]
 
 Random weights and synthetic inputs of the config's shapes; one mode per step drawn as in training
-(all five for PushT). MFU = XLA's FLOP count of the compiled step / step time / the card's dense
-bf16 peak (989 TFLOP/s for H100/H200), for every dtype.
+(all five for PushT). MFU = the analytic model FLOPs of a step (``training.metrics.model_flops``:
+trunk + both heads, forward + backward, frozen VAE not counted) / step time / the card's dense bf16
+peak (989 TFLOP/s for H100/H200), for every dtype. XLA's own count is in the JSON
+(``xla_tflops_per_step``): it undercounts the paper step on GPUs (cuBLAS calls).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 
 from uva_jax.configs_io import load_config
 from uva_jax.training import sharding
-from uva_jax.training.metrics import peak_flops, step_flops
+from uva_jax.training.metrics import model_flops, peak_flops, step_flops
 from uva_jax.training.trainer import Setup
 
 
@@ -75,6 +77,7 @@ def bench(config: str, batch: int, steps: int, dtype: str, inputs: str, dispatch
             times.append(time.perf_counter() - t0)
     med = float(np.median(times))
     peak = peak_flops()
+    mflops = model_flops(s.model, batch)
     return {
         "config": config,
         "dispatch": dispatch,
@@ -84,8 +87,9 @@ def bench(config: str, batch: int, steps: int, dtype: str, inputs: str, dispatch
         "step_ms": med * 1e3,
         "p90_ms": float(np.percentile(times, 90)) * 1e3,
         "samples_per_s": batch / med,
-        "tflops_per_step": (flops or 0) / 1e12,
-        "mfu": (flops / med / (peak * s.mesh.size)) if (flops and peak) else None,
+        "tflops_per_step": (mflops or 0) / 1e12,
+        "xla_tflops_per_step": (flops or 0) / 1e12,
+        "mfu": (mflops / med / (peak * s.mesh.size)) if (mflops and peak) else None,
         "compile_s": compile_s,
         "devices": s.mesh.size,
     }

@@ -72,6 +72,7 @@ def trunk(size: str = "mar_base", **kw) -> mlc.ConfigDict:
         attn_dropout=0.1,
         proj_dropout=0.1,
         remat=False,
+        attention="auto",
     )
     d.update(kw)
     return mlc.ConfigDict(d)

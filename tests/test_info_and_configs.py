@@ -199,3 +199,43 @@ def test_uva_action_config_has_no_video_head():
     assert n(ablated) < n(full)
     with pytest.raises(ValueError, match="video head"):
         UVA(m).generate_video(None, {}, jax.random.key(0))
+
+
+def test_attention_kernel_choice():
+    """trunk.attention: cuDNN flash attention only on GPU in half precision, and under "auto"
+    only where no attention dropout applies; XLA elsewhere (same math)."""
+    import jax.numpy as jnp
+
+    from uva_jax.models.layers import use_flash_attention
+
+    on_gpu = jax.default_backend() == "gpu"
+    assert not use_flash_attention("xla", jnp.bfloat16, False)
+    assert not use_flash_attention("auto", jnp.bfloat16, True)  # training with dropout: faithful XLA path
+    assert not use_flash_attention("cudnn", jnp.float32, False)  # cuDNN has no fp32 flash kernel
+    assert use_flash_attention("auto", jnp.bfloat16, False) == on_gpu
+    assert use_flash_attention("cudnn", jnp.bfloat16, True) == on_gpu
+    from uva_jax.config import uva_config_from_dict
+
+    with pytest.raises(ValueError, match="trunk.attention"):
+        uva_config_from_dict({"trunk": {"attention": "flash"}})
+
+
+def test_model_flops_closed_form():
+    """training.metrics.model_flops: 3 x (2 * matmul params per token/row + attention) per sample."""
+    import numpy as np
+
+    from uva_jax.configs_io import load_config, model_config
+    from uva_jax.models.uva import UVA
+    from uva_jax.training.metrics import model_flops
+
+    cfg = model_config(load_config("configs/uva_pusht.py:paper"))
+    m = UVA(cfg)
+    p = m.abstract_params()
+    trunk_k = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(p["trunk"]) if x.ndim == 2)
+    assert 170e6 < trunk_k < 175e6  # 24 MAR-B blocks (7.08 M each) + projections
+    s, d = 1024, 768
+    per_sample = 3 * (2 * trunk_k * s + 4 * s * s * d * 24)
+    f = model_flops(m, 32)
+    assert f == 2 * model_flops(m, 16)
+    assert 32 * per_sample < f < 32 * per_sample * 1.2  # the heads add ~15 %
+    assert abs(f / 1e12 - 48.45) < 0.05

@@ -81,6 +81,12 @@ class TrunkConfig:
     attn_dropout: float = 0.1
     proj_dropout: float = 0.1
     remat: bool = False  # jax.checkpoint per block (official `grad_checkpointing`)
+    # Attention kernel: "auto" = cuDNN flash attention on GPUs in bf16/fp16 where no attention
+    # dropout is applied (inference, or attn_dropout=0), XLA otherwise (training with attention
+    # dropout keeps the official semantics, with the score matrix rematerialised); "cudnn" = flash
+    # attention also in training, WITHOUT attention-probability dropout (a speed option, listed in
+    # docs/FIDELITY.md); "xla" = always XLA. Off GPU, and in fp32, everything runs on XLA.
+    attention: str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -223,6 +229,8 @@ class UVAConfig:
             bad = [m for m in self.modes if m in ("video", "forward_dynamics", "policy_planner")]
             if bad:
                 err("modes", f"{bad} need a video head but predict_video=False")
+        if self.trunk.attention not in ("auto", "cudnn", "xla"):
+            err("trunk.attention", f"unsupported {self.trunk.attention!r} (auto | cudnn | xla)")
         if self.compute_dtype not in ("float32", "bfloat16", "float16"):
             err("compute_dtype", f"unsupported {self.compute_dtype!r}")
         if self.mode_dispatch not in ("switch", "masked"):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -69,6 +70,15 @@ def gelu_exact(x: Array) -> Array:
     return jax.nn.gelu(x, approximate=False)
 
 
+def use_flash_attention(mode: str, dtype: Any, dropping: bool) -> bool:
+    """Whether an attention call runs JAX's cuDNN flash kernel (decided at trace time)."""
+    if mode == "xla" or (mode == "auto" and dropping):
+        return False
+    if jnp.dtype(dtype) not in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
+        return False
+    return jax.default_backend() == "gpu"
+
+
 def _dropout_attention(q: Array, k: Array, v: Array, key: Array, *, rate: float) -> Array:
     """softmax(q k^T / sqrt(d)) with dropout on the probabilities, then @ v; (B, N, H, d) layout."""
     logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(q.shape[-1])
@@ -80,10 +90,20 @@ def _dropout_attention(q: Array, k: Array, v: Array, key: Array, *, rate: float)
 class Attention(nnx.Module):
     """Multi-head self-attention with a fused qkv projection ([q; k; v] on the output axis)."""
 
-    def __init__(self, dim: int, num_heads: int, attn_drop: float, proj_drop: float, *, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        attn_drop: float,
+        proj_drop: float,
+        *,
+        attention: str = "xla",
+        rngs: nnx.Rngs,
+    ):
         self.num_heads = num_heads
         self.attn_drop = attn_drop
         self.proj_drop = proj_drop
+        self.attention = attention  # auto | cudnn | xla (see TrunkConfig.attention)
         self.qkv = xavier_linear(dim, 3 * dim, rngs=rngs)
         self.proj = xavier_linear(dim, dim, rngs=rngs)
 
@@ -93,7 +113,12 @@ class Attention(nnx.Module):
         qkv = self.qkv(x).reshape(b, n, 3, h, d // h)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         k_attn, k_proj = split_or_none(key, 2)
-        if k_attn is not None and self.attn_drop > 0.0:
+        dropping = k_attn is not None and self.attn_drop > 0.0
+        if use_flash_attention(self.attention, q.dtype, dropping):
+            # cuDNN fused (flash) attention; with attention="cudnn" in training the
+            # attention-probability dropout is not applied (JAX's cuDNN kernel has no keyed dropout)
+            out = jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+        elif dropping:
             # Training: dropout on the attention probabilities (timm semantics). Rematerialised:
             # only q, k, v are kept for the backward pass, not the (B, heads, N, N) logits,
             # probabilities and dropout mask (the paper model at B=32 would need ~4 GiB of those per
@@ -130,10 +155,11 @@ class Block(nnx.Module):
         eps: float,
         attn_drop: float,
         proj_drop: float,
+        attention: str = "xla",
         rngs: nnx.Rngs,
     ):
         self.norm1 = nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, rngs=rngs)
-        self.attn = Attention(dim, num_heads, attn_drop, proj_drop, rngs=rngs)
+        self.attn = Attention(dim, num_heads, attn_drop, proj_drop, attention=attention, rngs=rngs)
         self.norm2 = nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, rngs=rngs)
         self.mlp = Mlp(dim, int(dim * mlp_ratio), proj_drop, rngs=rngs)
 

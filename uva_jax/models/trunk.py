@@ -83,7 +83,14 @@ class Trunk(nnx.Module):
 
         ln = lambda: nnx.LayerNorm(d, epsilon=t.ln_eps, use_fast_variance=False, rngs=rngs)  # noqa: E731
         block = lambda: Block(  # noqa: E731
-            d, t.num_heads, t.mlp_ratio, eps=t.ln_eps, attn_drop=t.attn_dropout, proj_drop=t.proj_dropout, rngs=rngs
+            d,
+            t.num_heads,
+            t.mlp_ratio,
+            eps=t.ln_eps,
+            attn_drop=t.attn_dropout,
+            proj_drop=t.proj_dropout,
+            attention=t.attention,
+            rngs=rngs,
         )
         self.z_proj_ln = ln()
         self.encoder_blocks = nnx.List([block() for _ in range(t.encoder_depth)])

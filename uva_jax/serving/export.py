@@ -113,6 +113,10 @@ def export_policy(
     if (out / rt.METADATA_FILE).exists() and not overwrite:
         raise FileExistsError(f"{out} already holds an export (pass overwrite=True / --overwrite)")
     cfg = model.config
+    if len(tuple(platforms)) > 1 and cfg.trunk.attention != "xla":
+        # one program for several platforms: the cuDNN flash kernel would not lower for the CPU
+        # (the config written beside the export stays the model's own)
+        model = type(model)(dataclasses.replace(cfg, trunk=dataclasses.replace(cfg.trunk, attention="xla")))
     norm = {k: as_normalizer(v) for k, v in normalizers.items()}
     if "action" not in norm:
         raise ValueError(f"normalizers must contain 'action' (got {sorted(norm)})")

@@ -46,6 +46,32 @@ def step_flops(compiled: Any) -> float | None:
         return None
 
 
+def model_flops(model: Any, batch_size: int) -> float | None:
+    """Analytic FLOPs of one training step of a UVA model (forward + backward = 3x forward) over
+    the trainable part: every weight matrix of the trunk once per token (``2 * kernel params *
+    seq_len``), self-attention scores and mixing (``4 * seq_len^2 * width`` per block), the video
+    head once per token (x ``batch_mul``; policy / inverse modes skip it in the official code: it
+    is counted as if always run), the action head once per action. The frozen VAE encoder is not
+    counted. XLA's cost analysis undercounts steps whose matmuls become cuBLAS calls on GPUs
+    (13.0 vs 48.5 TFLOP for the paper step at B=32), so MFU uses this count. None for other models."""
+    cfg = getattr(model, "config", None)
+    if cfg is None or not hasattr(cfg, "seq_len") or not hasattr(model, "abstract_params"):
+        return None
+    p = model.abstract_params()
+
+    def kernels(tree: Any) -> int:
+        return sum(int(x.size) for x in jax.tree.leaves(tree) if len(x.shape) == 2)
+
+    s, d = cfg.seq_len + (cfg.text_tokens if cfg.text_dim else 0), cfg.trunk.width
+    blocks = cfg.trunk.encoder_depth + cfg.trunk.decoder_depth
+    fwd = 2 * kernels(p.get("trunk", {})) * s + 4 * s * s * d * blocks
+    if "video_head" in p:
+        fwd += 2 * kernels(p["video_head"]) * cfg.seq_len * cfg.video_head.batch_mul
+    if "action_head" in p:
+        fwd += 2 * kernels(p["action_head"]) * cfg.n_actions * cfg.action_head.batch_mul
+    return float(3 * fwd * batch_size)
+
+
 class MetricWriter:
     def __init__(self, workdir: str | Path, *, tensorboard: bool = True, wandb: dict | None = None):
         self.active = jax.process_index() == 0

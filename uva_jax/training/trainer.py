@@ -26,7 +26,7 @@ from uva_jax.config import TASK_MODES
 from uva_jax.configs_io import model_config
 from uva_jax.models.registry import build_model
 from uva_jax.training import checkpoints, init_from, inputs, sharding
-from uva_jax.training.metrics import MetricWriter, peak_flops, step_flops
+from uva_jax.training.metrics import MetricWriter, model_flops, peak_flops, step_flops
 from uva_jax.training.optim import EMAConfig, OptimConfig, lr_schedule, make_optimizer
 from uva_jax.training.train_step import TrainState, init_state, make_train_step
 
@@ -295,7 +295,7 @@ def _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at) -> dict[s
             with jax.profiler.StepTraceAnnotation("train", step_num=step):
                 if compiled is None:
                     compiled = setup.jit_step.lower(state, gb).compile()
-                    flops = step_flops(compiled)
+                    flops = model_flops(setup.model, int(t.batch_size)) or step_flops(compiled)
                 state, m = compiled(state, gb)
             if pending is not None:
                 check(pending)
