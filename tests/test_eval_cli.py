@@ -50,3 +50,31 @@ def test_eval_policy_command(tmp_path):
     per = json.loads((out / "per_seed.json").read_text())
     assert [r["seed"] for r in per] == [100000, 100001]
     assert list(out.glob("*.gif")) or list(out.glob("*.mp4"))
+
+
+def test_eval_policy_cross_simulator_gym_backend(tmp_path):
+    """The cross-simulator check: the same checkpoint and seeds through gym-pusht 0.1.8 (CPU)."""
+    from uva_jax.cli.eval import main
+
+    cfg = tiny_model_config(image_size=96)
+    params = UVA(cfg).init(jax.random.key(0))
+    exp = load_config(str(ROOT / "configs/uva_pusht.py:tiny"))
+    meta = {
+        "model": dataclasses.asdict(cfg),
+        "normalizers": {"action": MinMaxNormalizer.from_min_max([0.0, 0.0], [512.0, 512.0]).to_dict()},
+        "config": json.loads(exp.to_json_best_effort()),
+    }
+    ck = CheckpointManager(tmp_path / "ckpt", save_every=1, async_save=False)
+    ck.save(1, state={"step": np.zeros((), np.int32)}, params=params, meta=meta, force=True)
+    ck.close()
+    runs = {}
+    for backend in ("mjx", "gym"):
+        out = tmp_path / backend
+        argv = ["policy", "--checkpoint", str(tmp_path / "ckpt"), "--episodes", "2", "--max-steps", "4"]
+        argv += ["--num-steps", "2", "--backend", backend, "--videos", "0", "--out", str(out), "--no-progress"]
+        assert main(argv) == 0
+        runs[backend] = json.loads((out / "summary.json").read_text())
+    assert runs["gym"]["backend"] == "gym" and runs["gym"]["seeds"] == runs["mjx"]["seeds"]
+    assert runs["gym"]["method"] == "UVA" and runs["gym"]["n_history"] == cfg.n_history
+    # 4 steps of an untrained policy barely move the T: both simulators score the initial coverage
+    assert abs(runs["gym"]["mean_score"] - runs["mjx"]["mean_score"]) < 0.05

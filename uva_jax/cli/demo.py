@@ -1,123 +1,318 @@
-"""``make demo`` (interim, until the MJX PushT pipeline lands): train the ``tiny`` UVA for a few
-minutes on procedurally generated clips of a square pushed by 2-D velocity actions, then sample
-actions (policy), generate video (MAR iterative decoding) and write ``demo_out/``:
-``report.md``, ``metrics.json``, ``losses.csv`` and ``generated_vs_real.gif``.
+"""``make demo`` / ``uva-demo``: the whole UVA pipeline on PushT at CPU scale, in ~10 minutes.
+
+1. **Data**: PushT expert demonstrations generated in MJX (``data_pipelines.generate``; 96x96
+   frames, absolute-position actions), written as a dataset with a held-out split.
+2. **VAE**: the tiny KL autoencoder trained on those frames (``uva-train-vae``,
+   ``configs/vae_pusht.py:tiny``); reconstruction PSNR reported.
+3. **UVA**: the tiny UVA (``configs/uva_pusht.py:tiny``, 96x96 inputs) trained on the demos with that
+   VAE frozen (``uva-train``: all five task modes, EMA, checkpoints, metrics).
+4. **Evaluation**: the EMA policy in vectorised MJX envs on fixed seeds (``uva-eval policy``'s
+   runner): mean score, success rate, rollout videos; and video generation on held-out windows
+   (``uva-eval video``'s code, FVD off for speed): a predicted-vs-real strip, PSNR / SSIM.
+5. **Report**: ``demo_out/report.md`` with the numbers, ``loss.png`` (training curves) and the
+   videos.
+
+At this size the policy does not solve PushT (the tiny model sees ~10 minutes of CPU training);
+the same commands scale up: ``--episodes 2000 --uva-config configs/uva_pusht.py:small
+--vae-config configs/vae_pusht.py:small --uva-steps 30000`` on a GPU.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-import numpy as np
+
+def _log(msg: str) -> None:
+    print(f"[uva-demo] {msg}", flush=True)
 
 
-def synthetic_clips(rng: np.random.Generator, n: int, t: int, size: int, n_actions: int):
-    """Clips of a white square on a dark background moving by a constant velocity (the action)."""
-    frames = np.zeros((n, t, size, size, 3), np.uint8)
-    frames[..., 2] = 40
-    vel = rng.uniform(-1, 1, (n, 2))
-    start = rng.uniform(size * 0.25, size * 0.75, (n, 2))
-    half = max(size // 8, 1)
-    for i in range(n):
-        for k in range(t):
-            cx, cy = np.clip(start[i] + vel[i] * k * size / (4 * t), half, size - half - 1).astype(int)
-            frames[i, k, cy - half : cy + half, cx - half : cx + half] = 255
-    actions = np.repeat(vel[:, None, :], n_actions, axis=1).astype(np.float32)
-    return frames, actions
+def generate_data(out: Path, episodes: int, seed: int, max_steps: int) -> dict[str, Any]:
+    from data_pipelines.generate import GENERATOR_VERSION, generate_episodes
+    from data_pipelines.writer import write_dataset
+
+    stats: dict[str, int] = {}
+    eps = generate_episodes("pusht", episodes, seed=seed, batch=min(episodes, 32), max_steps=max_steps, stats=stats)
+    meta = {
+        "task": "pusht",
+        "generator": "data_pipelines.generate (MJX scripted expert), via uva-demo",
+        "generator_version": GENERATOR_VERSION,
+        "seed": seed,
+        "fps": 10,
+        "action_units": "absolute agent target position (px, 512x512 workspace)",
+        "generation_stats": stats,
+    }
+    m = write_dataset(eps, out, metadata=meta, val_ratio=0.1, seed=seed, overwrite=True, source="generate:pusht")
+    return {"counts": m["counts"], **stats}
+
+
+def train_vae(data: Path, out: Path, spec: str, steps: int) -> dict[str, Any]:
+    from uva_jax.configs_io import load_config
+    from uva_jax.training.vae_trainer import train_vae as run
+
+    cfg = load_config(
+        spec, [f"train.steps={steps}", f"train.eval_every={max(steps // 2, 1)}", "train.async_save=False"]
+    )
+    r = run(cfg, data, out)
+    return {"step": int(r["step"]), "psnr": float(r["psnr"]), "psnr_orig": float(r.get("psnr_orig", r["psnr"]))}
+
+
+def train_uva(data: Path, vae: Path, out: Path, spec: str, steps: int, overrides: Sequence[str]) -> dict[str, Any]:
+    from uva_jax.configs_io import load_config
+    from uva_jax.training.trainer import train
+
+    ov = [
+        f"data.path={data}",
+        f"train.vae_checkpoint={vae}",
+        f"train.num_steps={steps}",
+        f"train.ckpt_every={max(steps // 4, 1)}",
+        f"train.val_every={max(steps // 4, 1)}",
+        "train.eval_every=0",
+        "train.sample_every=0",
+        "train.tensorboard=False",
+        *overrides,
+    ]
+    if "tiny" in spec:
+        ov.insert(0, "model.image_size=96")  # the env's frames; the model resizes them for its VAE
+    cfg = load_config(spec, ov)
+    t0 = time.time()
+    s = train(cfg, out)
+    return {"final_step": int(s.get("step", steps)), "seconds": round(time.time() - t0, 1), "config": spec}
+
+
+def read_metrics(path: Path) -> tuple[list[dict], list[dict]]:
+    train, val = [], []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except ValueError:
+                continue
+            (val if any(k.startswith("val/") for k in r) else train).append(r)
+    return train, val
+
+
+def plot_losses(records: list[dict], out: Path, keys: Sequence[str] = ("loss", "video_loss", "action_loss")) -> bool:
+    """A line plot of the training curves (matplotlib when installed, else drawn with PIL)."""
+    series = {k: [(r["step"], r[k]) for r in records if k in r and "step" in r] for k in keys}
+    series = {k: v for k, v in series.items() if v}
+    if not series:
+        return False
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+        for k, v in series.items():
+            ax.plot(*zip(*v, strict=True), label=k)
+        ax.set_xlabel("step")
+        ax.set_ylabel("loss")
+        ax.set_yscale("log")
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out)
+        plt.close(fig)
+        return True
+    except ImportError:
+        pass
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    w, h, pad = 720, 420, 50
+    img = Image.new("RGB", (w, h), "white")
+    d = ImageDraw.Draw(img)
+    steps = [s for v in series.values() for s, _ in v]
+    vals = np.log10([max(y, 1e-8) for v in series.values() for _, y in v])
+    x0, x1, y0, y1 = min(steps), max(steps) or 1, float(vals.min()), float(vals.max())
+    y1 = y1 if y1 > y0 else y0 + 1
+
+    def xy(s: float, y: float) -> tuple[float, float]:
+        fx = (s - x0) / max(x1 - x0, 1)
+        fy = (np.log10(max(y, 1e-8)) - y0) / (y1 - y0)
+        return pad + fx * (w - 2 * pad), h - pad - fy * (h - 2 * pad)
+
+    d.rectangle([pad, pad, w - pad, h - pad], outline="black")
+    d.text((w // 2 - 15, h - pad + 15), "step", fill="black")
+    d.text((5, pad - 20), f"loss (log10 {y0:.2f}..{y1:.2f})", fill="black")
+    d.text((pad, h - pad + 3), str(x0), fill="black")
+    d.text((w - pad - 30, h - pad + 3), str(x1), fill="black")
+    colors = ["#1f77b4", "#ff7f0e", "#2ca02c"]
+    for i, (k, v) in enumerate(series.items()):
+        pts = [xy(s, y) for s, y in v]
+        if len(pts) > 1:
+            d.line(pts, fill=colors[i % 3], width=2)
+        d.text((w - pad - 110, pad + 8 + 14 * i), k, fill=colors[i % 3])
+    img.save(out)
+    return True
+
+
+def evaluate_policy(ckpt: Path, out: Path, episodes: int, max_steps: int, seed_start: int) -> dict[str, Any]:
+    import jax
+
+    from uva_jax.envs import samplers
+    from uva_jax.envs.pusht import make_pusht
+    from uva_jax.evaluation.backends import MJXBackend
+    from uva_jax.evaluation.runner import RunnerConfig, evaluate
+    from uva_jax.serving.policy import Policy
+
+    pol = Policy.from_checkpoint(ckpt)
+    seeds = list(range(seed_start, seed_start + episodes))
+    rc = RunnerConfig(
+        n_obs_steps=pol.n_obs_steps, n_action_steps=pol.n_action_steps, max_steps=max_steps, n_video=2, progress=True
+    )
+    res = evaluate(
+        MJXBackend(make_pusht("pusht")),
+        pol.runner_policy(),
+        None,
+        samplers.states_for_seeds(seeds),
+        jax.random.key(0),
+        seeds=seeds,
+        config=rc,
+    )
+    res.write(out)
+    return res.summary()
+
+
+def evaluate_video(ckpt: Path, data: Path, out: Path, clips: int) -> dict[str, Any]:
+    from uva_jax.evaluation.video_eval import evaluate_video as run
+
+    r = run(str(ckpt), str(data), clips=clips, iters=(1, 4), batch=8, fvd=False, strip=4, out=out, progress=True)
+    rows = {row["name"]: {k: row.get(k) for k in ("psnr", "ssim")} for row in r["rows"]}
+    return {"n_clips": r["n_clips"], "rows": rows, "files": r["files"]}
+
+
+def report(out: Path, info: dict[str, Any]) -> str:
+    d, v, u, p, vid = info["data"], info["vae"], info["uva"], info["policy"], info.get("video", {})
+    lo, hi = p["success_ci95"]
+    lines = [
+        "# uva_jax demo: PushT in MJX, tiny VAE + tiny UVA on the CPU",
+        "",
+        f"Total wall time {info['seconds_total']:.0f} s ({info['timings']}).",
+        "",
+        "## Data",
+        f"- {sum((d['counts'] or {}).values())} ({', '.join(f'{k} {v}' for k, v in (d['counts'] or {}).items())}) "
+        f"PushT expert episodes generated in MJX ({d.get('rollouts', '?')} rollouts, "
+        f"{d.get('dropped', 0)} failures dropped), 96x96 frames: `data/`",
+        "",
+        "## VAE (`configs/vae_pusht.py:tiny`)",
+        f"- {v['step']} steps; held-out reconstruction PSNR {v['psnr']:.2f} dB at the model's resolution, "
+        f"{v['psnr_orig']:.2f} dB at 96x96: `vae/`",
+        "",
+        f"## UVA (`{u['config']}`, 96x96 inputs)",
+        f"- {u['final_step']} steps in {u['seconds']:.0f} s; loss {u['loss_first']:.3f} (first log) -> "
+        f"{u['loss_last']:.3f} (last log); curves in `loss.png`, all metrics in `uva/metrics.jsonl`",
+        "",
+        "## Policy in vectorised MJX PushT",
+        f"- {p['n_episodes']} episodes (seeds {info['seeds'][0]}..{info['seeds'][1]}): mean score "
+        f"{p['mean_score']:.3f}, success rate {p['success_rate']:.3f} (95 % CI [{lo:.3f}, {hi:.3f}])",
+        "- rollout videos: " + ", ".join(f"`{f}`" for f in info["rollout_files"]),
+        "",
+        "## Video generation on held-out windows",
+    ]
+    for name, r in vid.get("rows", {}).items():
+        if r.get("psnr") is not None:
+            lines.append(f"- {name}: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.3f}")
+    if vid.get("files"):
+        lines.append("- predicted vs real: " + ", ".join(f"`{Path(f).name}`" for f in vid["files"]))
+    lines += [
+        "",
+        "## What to expect",
+        "The tiny model trained for minutes on a CPU does not solve PushT (expect a low mean score, "
+        "blurry predicted frames); the point is that every stage runs end to end. The same pipeline "
+        "at scale: `python -m data_pipelines.generate --task pusht --episodes 2000 --out data/pusht`, "
+        "`uva-train-vae --config configs/vae_pusht.py:small --data data/pusht --workdir runs/vae`, "
+        "`uva-train --config configs/uva_pusht.py:small --workdir runs/uva --config.data.path=data/pusht "
+        "--config.train.vae_checkpoint=runs/vae`, `uva-eval policy --checkpoint runs/uva/checkpoints`.",
+        "",
+    ]
+    text = "\n".join(lines)
+    (out / "report.md").write_text(text)
+    return text
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="uva-demo", description=__doc__)
+    p = argparse.ArgumentParser(prog="uva-demo", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--out", default="demo_out")
-    p.add_argument("--config", default="configs/uva_pusht.py:tiny")
-    p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--episodes", type=int, default=48, help="expert demonstrations to generate")
+    p.add_argument("--max-steps", type=int, default=300, help="expert episode budget (steps)")
+    p.add_argument("--vae-config", default="configs/vae_pusht.py:tiny")
+    p.add_argument("--vae-steps", type=int, default=400)
+    p.add_argument("--uva-config", default="configs/uva_pusht.py:tiny")
+    p.add_argument("--uva-steps", type=int, default=1500)
+    p.add_argument("--eval-episodes", type=int, default=8)
+    p.add_argument("--eval-max-steps", type=int, default=200)
+    p.add_argument("--video-clips", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--keep", action="store_true", help="reuse data/ and vae/ from an earlier run in --out")
+    p.add_argument("--set", action="append", default=[], help="extra UVA config override k=v (repeatable)")
     args = p.parse_args(argv)
 
-    import imageio.v2 as imageio
-    import jax
-    import optax
-    from tqdm import tqdm
-
-    from uva_jax.configs_io import load_config, model_config
-    from uva_jax.models.uva import UVA
-
-    out = Path(args.out)
+    out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    cfg = model_config(load_config(args.config))
-    model = UVA(cfg)
-    rng = np.random.default_rng(args.seed)
-    t_total = cfg.n_history + cfg.n_future
-    frames, actions = synthetic_clips(rng, 256, t_total, cfg.image_size, cfg.n_actions)
+    data, vae, uva = out / "data", out / "vae", out / "uva"
+    timings: dict[str, float] = {}
+    t_all = time.time()
 
-    params = model.init(jax.random.key(args.seed))
-    frozen = {"vae": params.pop("vae")}
-    tx = optax.adamw(1e-3, b1=0.9, b2=0.95, weight_decay=0.02)
-    opt = tx.init(params)
+    def stage(name: str):
+        timings[name] = time.time()
+        _log(f"{name} ...")
 
-    @jax.jit
-    def step(p, o, batch, key):
-        (loss, m), g = jax.value_and_grad(lambda pp: model.compute_loss({**pp, **frozen}, batch, key), has_aux=True)(p)
-        upd, o = tx.update(g, o, p)
-        return optax.apply_updates(p, upd), o, m
+    def done(name: str) -> None:
+        timings[name] = round(time.time() - timings[name], 1)
+        _log(f"{name} done in {timings[name]:.0f} s")
 
-    losses = []
-    t0 = time.time()
-    for i in tqdm(range(args.steps), desc="train tiny UVA"):
-        idx = rng.integers(0, len(frames), args.batch)
-        batch = {
-            "history_frames": frames[idx, : cfg.n_history],
-            "future_frames": frames[idx, cfg.n_history :],
-            "actions": actions[idx],
-        }
-        params, opt, m = step(params, opt, batch, jax.random.key(i))
-        losses.append({k: float(v) for k, v in m.items()})
-    train_s = time.time() - t0
+    info: dict[str, Any] = {}
+    stage("data")
+    if args.keep and (data / "metadata.json").exists():
+        meta = json.loads((data / "metadata.json").read_text())
+        info["data"] = {"counts": meta.get("counts"), **meta.get("generation_stats", {})}
+    else:
+        info["data"] = generate_data(data, args.episodes, args.seed, args.max_steps)
+    done("data")
 
-    full = {**params, **frozen}
-    test_f, test_a = synthetic_clips(np.random.default_rng(args.seed + 1), 4, t_total, cfg.image_size, cfg.n_actions)
-    obs = {"history_frames": test_f[:, : cfg.n_history]}
-    pred_a = np.asarray(jax.jit(model.sample_actions)(full, obs, jax.random.key(1)))
-    gen = jax.jit(lambda p, o, k: model.generate_video(p, o, k, num_iters=2, return_actions=True))
-    video = gen(full, obs, jax.random.key(2))
-    real = test_f[:, cfg.n_history :].astype(np.float32) / 255.0
-    fake = np.asarray(jax.image.resize(video["frames"], real.shape, "linear"))
-    strip = np.concatenate([np.concatenate(list(real), axis=2), np.concatenate(list(fake), axis=2)], axis=1)
-    imageio.mimsave(out / "generated_vs_real.gif", [(f * 255).astype(np.uint8) for f in strip], duration=0.5)
+    stage("vae")
+    if not (args.keep and vae.exists()):
+        shutil.rmtree(vae, ignore_errors=True)
+    info["vae"] = train_vae(data, vae, args.vae_config, args.vae_steps)
+    done("vae")
 
-    with open(out / "losses.csv", "w") as f:
-        f.write("step,mode,loss,video_loss,action_loss\n")
-        for i, m in enumerate(losses):
-            f.write(f"{i},{int(m['mode'])},{m['loss']:.5f},{m['video_loss']:.5f},{m['action_loss']:.5f}\n")
-    first = float(np.mean([m["loss"] for m in losses[:20]]))
-    last = float(np.mean([m["loss"] for m in losses[-20:]]))
-    metrics = {
-        "config": args.config,
-        "steps": args.steps,
-        "train_seconds": round(train_s, 1),
-        "loss_first20": first,
-        "loss_last20": last,
-        "action_l2_policy": float(np.sqrt(((pred_a - test_a) ** 2).sum(-1)).mean()),
-        "action_l2_zero_baseline": float(np.sqrt((test_a**2).sum(-1)).mean()),
-    }
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    (out / "report.md").write_text(
-        "# uva_jax demo (interim)\n\n"
-        f"Trained `{args.config}` for {args.steps} steps ({train_s:.0f} s) on synthetic pushed-square clips.\n\n"
-        f"- mean loss, first 20 steps: {first:.3f}; last 20 steps: {last:.3f}\n"
-        f"- policy action L2 (normalised units): {metrics['action_l2_policy']:.3f} "
-        f"(zero-action baseline {metrics['action_l2_zero_baseline']:.3f})\n"
-        "- `generated_vs_real.gif`: top row real future frames, bottom row generated (2 iterations)\n\n"
-        "The MJX PushT demo (expert data, rollouts, success rate) replaces this once the env and data "
-        "pipeline land.\n"
+    stage("uva")
+    shutil.rmtree(uva, ignore_errors=True)
+    info["uva"] = train_uva(data, vae, uva, args.uva_config, args.uva_steps, args.set)
+    train_recs, _ = read_metrics(uva / "metrics.jsonl")
+    losses = [r["loss"] for r in train_recs if "loss" in r]
+    info["uva"].update(
+        loss_first=losses[0] if losses else float("nan"), loss_last=losses[-1] if losses else float("nan")
     )
-    print(json.dumps(metrics, indent=2))
-    print(f"wrote {out}/report.md, metrics.json, losses.csv, generated_vs_real.gif")
+    plot_losses(train_recs, out / "loss.png")
+    done("uva")
+
+    stage("policy_eval")
+    seed_start = 100000
+    info["policy"] = evaluate_policy(
+        uva / "checkpoints", out / "rollouts", args.eval_episodes, args.eval_max_steps, seed_start
+    )
+    info["seeds"] = [seed_start, seed_start + args.eval_episodes - 1]
+    info["rollout_files"] = sorted(str(f.relative_to(out)) for f in (out / "rollouts").glob("rollout_*"))
+    done("policy_eval")
+
+    stage("video_eval")
+    info["video"] = evaluate_video(uva / "checkpoints", data, out / "video", args.video_clips)
+    done("video_eval")
+
+    info["seconds_total"] = round(time.time() - t_all, 1)
+    info["timings"] = ", ".join(f"{k} {v:.0f} s" for k, v in timings.items())
+    (out / "metrics.json").write_text(json.dumps(info, indent=2, default=str))
+    print(report(out, info))
+    _log(f"wrote {out}/report.md, metrics.json, loss.png, rollouts/, video/")
     return 0
 
 

@@ -109,6 +109,7 @@ def write_strip(path: Path, history: np.ndarray, real: np.ndarray, preds: Mappin
     ``history`` (n, Th, H, W, 3), ``real`` / ``preds[K]`` (n, Tf, H, W, 3) uint8."""
     import imageio.v2 as imageio
 
+    Path(path).mkdir(parents=True, exist_ok=True)
     n, th, h, w, c = history.shape
     gap = 2
 

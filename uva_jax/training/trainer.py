@@ -131,10 +131,16 @@ def place(host_tree: Any, shardings: Any) -> Any:
     return jax.tree.map(one, host_tree, shardings)
 
 
+def _checkpoint_path(path: str | Path) -> Path:
+    """A workdir (``uva-train`` / ``uva-train-vae``) -> its ``checkpoints/``; else ``path``."""
+    p = Path(path)
+    return p / "checkpoints" if (p / "checkpoints").is_dir() else p
+
+
 def _apply_inits(setup: Setup, state: TrainState) -> TrainState:
     t = setup.cfg.train
     if t.get("init_from", ""):
-        src = checkpoints.restore_params(t.init_from)
+        src = checkpoints.restore_params(_checkpoint_path(t.init_from))
         params, rep = init_from.merge_matching(state.params, src)
         log.warning("init_from %s: %s", t.init_from, init_from.summarize(rep))
         state = state.replace(params=params, ema=jax.tree.map(jnp.copy, params))
@@ -142,7 +148,7 @@ def _apply_inits(setup: Setup, state: TrainState) -> TrainState:
             frozen, _ = init_from.merge_matching(state.frozen, {"vae": src["vae"]})
             state = state.replace(frozen=frozen)
     if t.get("vae_checkpoint", ""):
-        vae = checkpoints.restore_params(t.vae_checkpoint)
+        vae = checkpoints.restore_params(_checkpoint_path(t.vae_checkpoint))
         vae = vae.get("vae", vae) if isinstance(vae, dict) else vae
         frozen, rep = init_from.merge_matching(state.frozen, {"vae": vae})
         if rep["missing"] or rep["shape_mismatch"]:
