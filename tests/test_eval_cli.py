@@ -27,9 +27,8 @@ def test_disturbance_presets_change_pixels():
         assert img.shape == base.shape and np.abs(img.astype(int) - base).sum() > 0, name
 
 
-def test_eval_policy_command(tmp_path):
-    from uva_jax.cli.eval import main
-
+def _tiny_checkpoint(path):
+    """A random-weight tiny UVA (96x96 inputs) saved as a training checkpoint; returns its config."""
     cfg = tiny_model_config(image_size=96)
     params = UVA(cfg).init(jax.random.key(0))
     exp = load_config(str(ROOT / "configs/uva_pusht.py:tiny"))
@@ -38,9 +37,16 @@ def test_eval_policy_command(tmp_path):
         "normalizers": {"action": MinMaxNormalizer.from_min_max([0.0, 0.0], [512.0, 512.0]).to_dict()},
         "config": json.loads(exp.to_json_best_effort()),
     }
-    ck = CheckpointManager(tmp_path / "ckpt", save_every=1, async_save=False)
+    ck = CheckpointManager(path, save_every=1, async_save=False)
     ck.save(1, state={"step": np.zeros((), np.int32)}, params=params, meta=meta, force=True)
     ck.close()
+    return cfg
+
+
+def test_eval_policy_command(tmp_path):
+    from uva_jax.cli.eval import main
+
+    _tiny_checkpoint(tmp_path / "ckpt")
     out = tmp_path / "eval"
     argv = ["policy", "--checkpoint", str(tmp_path / "ckpt"), "--episodes", "2", "--max-steps", "4"]
     argv += ["--num-steps", "2", "--disturbance", "distractors", "--videos", "1", "--out", str(out), "--no-progress"]
@@ -56,17 +62,7 @@ def test_eval_policy_cross_simulator_gym_backend(tmp_path):
     """The cross-simulator check: the same checkpoint and seeds through gym-pusht 0.1.8 (CPU)."""
     from uva_jax.cli.eval import main
 
-    cfg = tiny_model_config(image_size=96)
-    params = UVA(cfg).init(jax.random.key(0))
-    exp = load_config(str(ROOT / "configs/uva_pusht.py:tiny"))
-    meta = {
-        "model": dataclasses.asdict(cfg),
-        "normalizers": {"action": MinMaxNormalizer.from_min_max([0.0, 0.0], [512.0, 512.0]).to_dict()},
-        "config": json.loads(exp.to_json_best_effort()),
-    }
-    ck = CheckpointManager(tmp_path / "ckpt", save_every=1, async_save=False)
-    ck.save(1, state={"step": np.zeros((), np.int32)}, params=params, meta=meta, force=True)
-    ck.close()
+    cfg = _tiny_checkpoint(tmp_path / "ckpt")
     runs = {}
     for backend in ("mjx", "gym"):
         out = tmp_path / backend

@@ -53,7 +53,7 @@ import numpy as np
 from flax import nnx
 
 from uva_jax.models import diffusion as gd
-from uva_jax.models.layers import torch_default_bias_init, torch_default_kernel_init, torch_linear
+from uva_jax.models.layers import floating_cast, torch_default_bias_init, torch_default_kernel_init, torch_linear
 
 Array = jax.Array
 Params = dict[str, Any]
@@ -498,10 +498,6 @@ class DPNet(nnx.Module):
         self.unet = ConditionalUnet1D(cfg, rngs=rngs)
 
 
-def _floating_cast(tree: Any, dtype: Any) -> Any:
-    return jax.tree_util.tree_map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
-
-
 # ---- the model -----------------------------------------------------------------------------------
 class DiffusionPolicyCNN:
     """Static model description + pure functions over explicit ``params`` (the UVA contract)."""
@@ -524,7 +520,7 @@ class DiffusionPolicyCNN:
     def _net(self, params: Params) -> DPNet:
         dt = jnp.dtype(self.config.compute_dtype)
         if dt != jnp.float32:
-            params = _floating_cast(params, dt)
+            params = floating_cast(params, dt)
         return nnx.merge(self.graphdef, params)
 
     def sample_diffusion(self, num_steps: int | str | None = None) -> gd.Diffusion:

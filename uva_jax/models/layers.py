@@ -60,6 +60,11 @@ def dropout(x: Array, rate: float, key: Array | None) -> Array:
     return jnp.where(keep, x / (1.0 - rate), jnp.zeros_like(x))
 
 
+def floating_cast(tree: Any, dtype: Any) -> Any:
+    """Every floating array of ``tree`` cast to ``dtype`` (integer / key leaves unchanged)."""
+    return jax.tree_util.tree_map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
 def split_or_none(key: Array | None, n: int) -> list[Array | None]:
     if key is None:
         return [None] * n

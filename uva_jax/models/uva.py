@@ -33,6 +33,7 @@ from uva_jax.models import diffusion as gd
 from uva_jax.models import masking
 from uva_jax.models.action_head import ActionAggregator
 from uva_jax.models.diffusion_head import SimpleMLPAdaLN
+from uva_jax.models.layers import floating_cast
 from uva_jax.models.modes import NEEDS_ACTIONS, mode_id, mode_spec, mode_tables
 from uva_jax.models.preprocess import resize_bilinear, to_model_range, to_unit_range
 from uva_jax.models.trunk import Trunk, TrunkInputs
@@ -75,10 +76,6 @@ class GenState:
     revealed_at: Array  # (B, S, Tf) int32: iteration that wrote the token, -1 if none (trace)
 
 
-def _floating_cast(tree: Any, dtype: Any) -> Any:
-    return jax.tree_util.tree_map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
-
-
 class UVA:
     """Static model description + pure functions over explicit ``params``."""
 
@@ -103,13 +100,13 @@ class UVA:
     def _net(self, params: Params) -> UVANet:
         dt = jnp.dtype(self.config.compute_dtype)
         if dt != jnp.float32:
-            params = {k: (v if k == "vae" else _floating_cast(v, dt)) for k, v in params.items()}
+            params = {k: (v if k == "vae" else floating_cast(v, dt)) for k, v in params.items()}
         return nnx.merge(self.graphdef, params)
 
     def _vae(self, params: Params) -> tuple[Any, Any]:
         """The VAE module in its compute dtype (``config.vae_dtype``; params cast, not stored)."""
         dt = jnp.dtype(self.config.vae_dtype)
-        vp = params["vae"] if dt == jnp.float32 else _floating_cast(params["vae"], dt)
+        vp = params["vae"] if dt == jnp.float32 else floating_cast(params["vae"], dt)
         return nnx.merge(self.graphdef, {**params, "vae": vp}).vae, dt
 
     def sample_diffusion(self, head: str, steps: str) -> gd.Diffusion:
