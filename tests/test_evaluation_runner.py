@@ -66,3 +66,32 @@ def test_replay_policy_and_interval():
     np.testing.assert_array_equal(pol(None, {}, None)[0, :, 0], [16, 18, 18, 18])
     lo, hi = wilson_interval(45, 50)
     assert 0.78 < lo < 0.8 and 0.95 < hi < 0.97
+
+
+def test_mjx_pusht_scripted_perfect_and_zero_policies():
+    """In MJX PushT through the runner: the scripted expert's actions replayed score 1.0 (every
+    episode a success); a policy that holds the agent still scores about the initial-state reward
+    (at least it; a little more where the resting agent touches the T and the contact settles it)."""
+    from uva_jax.envs import coverage, samplers
+    from uva_jax.envs import pusht_geometry as geo
+    from uva_jax.envs.pusht import make_pusht
+    from uva_jax.evaluation.backends import MJXBackend
+    from uva_jax.evaluation.expert_rollouts import expert_rollouts
+
+    seeds = [100000, 100001]
+    init = samplers.states_for_seeds(seeds)
+    ex = expert_rollouts(init, jax.random.key(0))
+    assert ex.success.all()
+    backend = MJXBackend(make_pusht("pusht"))
+    cfg = RunnerConfig(n_obs_steps=2, n_action_steps=8, max_steps=int(ex.steps.max()) + 8, n_video=0, progress=False)
+    res = evaluate(backend, replay_policy(ex.actions, 8), None, init, jax.random.key(0), seeds=seeds, config=cfg)
+    assert res.success.all() and res.mean_score == 1.0
+
+    def hold(params, hist, key):
+        return np.repeat(hist["agent_pos"][:, -1:], 8, axis=1)
+
+    res0 = evaluate(backend, hold, None, init, jax.random.key(0), seeds=seeds, config=cfg)
+    block = np.asarray(init)[:, 2:5]
+    r0 = np.asarray([float(coverage.reward(b, geo.GOAL_POSE)) for b in block])
+    assert np.all(res0.max_reward >= r0 - 1e-4) and np.all(res0.max_reward <= r0 + 0.1), (res0.max_reward, r0)
+    assert not res0.success.any()
