@@ -201,6 +201,9 @@ def train(**kw) -> mlc.ConfigDict:
         init_on="host",  # host: eager init on the CPU, then placed; device: jitted sharded init
         init_from="",  # stage 2: a stage-1 workdir/checkpoint (EMA params, name+shape matching)
         vae_checkpoint="",  # a uva-train-vae workdir/checkpoint (frozen VAE)
+        # latent scale: "auto" = 1/std of that VAE's latents (its latent_stats.json, LDM's rule) when
+        # recorded, else model.vae.scale_factor (0.2325: the official KL-16's); "config" = always the latter
+        vae_scale_factor="auto",
         tensorboard=True,
         wandb=dict(enabled=False, project="uva_jax", name=""),
         progress=True,

@@ -177,6 +177,26 @@ def test_trained_params_drop_into_uva(trained):
     _same_structure(ours, tiny.abstract_params()["vae"])
 
 
+def test_latent_scale_factor_recorded_and_used(trained):
+    """latent_stats.json: std of posterior samples of the eval frames (LDM's 1/std rule); the UVA
+    trainer takes it with train.vae_scale_factor="auto" (default) and ignores it with "config"."""
+    import json as _json
+
+    from uva_jax.training.trainer import _resolve_vae_scale
+
+    wd, res = trained
+    st = _json.loads((wd / vt.LATENT_STATS_FILE).read_text())
+    assert st["latent_std"] == pytest.approx(res["latent_std"]) and st["scale_factor"] == pytest.approx(
+        1 / st["latent_std"]
+    )
+    assert vt.latent_scale_factor(wd) == vt.latent_scale_factor(wd / "checkpoints") == pytest.approx(st["scale_factor"])
+    cfg = load_config(str(ROOT / "configs/uva_pusht.py:tiny"), [f"train.vae_checkpoint={wd}"])
+    assert _resolve_vae_scale(cfg).model.vae.scale_factor == pytest.approx(st["scale_factor"])
+    assert cfg.model.vae.scale_factor == pytest.approx(0.2325)  # the caller's config is not mutated
+    cfg.train.vae_scale_factor = "config"
+    assert _resolve_vae_scale(cfg).model.vae.scale_factor == pytest.approx(0.2325)
+
+
 def test_configs_match_their_uva_models():
     for variant in ("paper", "small", "tiny"):
         c = vt.parse_config(load_config(str(ROOT / f"configs/vae_pusht.py:{variant}")))

@@ -131,6 +131,26 @@ def place(host_tree: Any, shardings: Any) -> Any:
     return jax.tree.map(one, host_tree, shardings)
 
 
+def _resolve_vae_scale(cfg: Any) -> Any:
+    """``train.vae_scale_factor="auto"`` with a ``train.vae_checkpoint`` trained by uva-train-vae:
+    the model's latent scale becomes 1/std of that VAE's latents (a copy of ``cfg`` is returned)."""
+    t = cfg.train
+    mode = str(t.get("vae_scale_factor", "auto"))
+    if mode == "config" or not t.get("vae_checkpoint", ""):
+        return cfg
+    if mode != "auto":
+        raise ValueError(f"train.vae_scale_factor: 'auto' or 'config', got {mode!r}")
+    from uva_jax.training.vae_trainer import latent_scale_factor
+
+    sf = latent_scale_factor(t.vae_checkpoint)
+    if sf is None:
+        return cfg
+    cfg = cfg.copy_and_resolve_references()
+    log.warning("vae_checkpoint %s: latent scale factor %.4f (1/std of its latents)", t.vae_checkpoint, sf)
+    cfg.model.vae.scale_factor = float(sf)
+    return cfg
+
+
 def _checkpoint_path(path: str | Path) -> Path:
     """A workdir (``uva-train`` / ``uva-train-vae``) -> its ``checkpoints/``; else ``path``."""
     p = Path(path)
@@ -217,6 +237,7 @@ def train(
     wd = Path(workdir)
     wd.mkdir(parents=True, exist_ok=True)
     t = cfg.train
+    cfg = _resolve_vae_scale(cfg)
     setup = Setup(cfg, mesh)
     model_cfg = setup.model_cfg
     seed = int(cfg.get("seed", 0))

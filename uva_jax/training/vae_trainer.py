@@ -467,9 +467,10 @@ class _Fns:
     def _eval_step(self, params: Params, frames: Array) -> dict[str, Array]:
         vae = nnx.merge(self.graphdef, params)
         x = preprocess(frames, self.vae_cfg.resolution)
-        mean, _ = vae.moments(x)
+        mean, logvar = vae.moments(x)
         recon = jnp.clip(vae.decode(mean), -1.0, 1.0)
         h, w = frames.shape[1:3]
+        post = mean.astype(jnp.float32), jnp.exp(logvar.astype(jnp.float32))
         orig = frames.astype(jnp.float32)
         real255, rec255 = _to_255(x), _to_255(recon)
         return {
@@ -478,6 +479,9 @@ class _Fns:
             # the resize round trip alone (frame size -> resolution -> frame size): psnr_orig's ceiling
             "psnr_orig_resize_only": psnr(orig, _to_255(_resize_hw(x, h, w))),
             "l1": jnp.mean(jnp.abs(x - recon), axis=(1, 2, 3)),
+            # per-frame moments of a posterior sample z (for the latent scale factor, LDM-style)
+            "z_mean": jnp.mean(post[0], axis=(1, 2, 3)),
+            "z_sq": jnp.mean(post[0] ** 2 + post[1], axis=(1, 2, 3)),
             "real": jnp.round(real255).astype(jnp.uint8),
             "recon": jnp.round(rec255).astype(jnp.uint8),
         }
@@ -704,7 +708,7 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
         eb = max(n_dev, -(-min(tc.eval_batch, max(1, len(ev_idx))) // n_dev) * n_dev)
 
         def evaluate(step: int, params: Params) -> dict[str, float]:
-            sums = {"psnr": 0.0, "psnr_orig": 0.0, "psnr_orig_resize_only": 0.0, "l1": 0.0}
+            sums = {"psnr": 0.0, "psnr_orig": 0.0, "psnr_orig_resize_only": 0.0, "l1": 0.0, "z_mean": 0.0, "z_sq": 0.0}
 
             def run(idx: np.ndarray) -> dict[str, Array]:
                 frames = eval_pool.frames[np.pad(idx, (0, eb - len(idx)), mode="edge")]
@@ -721,6 +725,7 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
                 real, rec = jax.device_get((out["real"][:k], out["recon"][:k]))
                 _write_grid(os.path.join(workdir, "samples", f"recon_{step:07d}.png"), real, rec)
             res = {k: v / len(ev_idx) for k, v in sums.items()}
+            res["latent_std"] = float(np.sqrt(max(res.pop("z_sq") - res.pop("z_mean") ** 2, 1e-12)))
             _append(metrics_fn, {"kind": "eval", "step": step, **res, "frames": len(ev_idx), "split": eval_pool.split})
             return {"step": step, **res}
 
@@ -795,8 +800,14 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
         if prefetch is not None:
             prefetch.close()
         mgr.close()
+    std = float(last_eval["latent_std"])
+    if _is_main():  # the UVA trainer scales latents by 1 / std (train.vae_scale_factor="auto")
+        with open(os.path.join(workdir, LATENT_STATS_FILE), "w") as f:
+            json.dump({"step": step, "latent_std": std, "scale_factor": 1.0 / std, "split": eval_pool.split}, f)
     result = {
         "step": step,
+        "latent_std": std,
+        "scale_factor": 1.0 / std,
         "psnr": last_eval["psnr"],
         "psnr_orig": last_eval["psnr_orig"],
         "psnr_orig_resize_only": last_eval["psnr_orig_resize_only"],
@@ -816,6 +827,20 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
         flush=True,
     )
     return result
+
+
+LATENT_STATS_FILE = "latent_stats.json"
+
+
+def latent_scale_factor(workdir: str | os.PathLike) -> float | None:
+    """``1 / std`` of the trained VAE's posterior latents on its eval frames (LDM's scale-factor
+    rule), from a ``uva-train-vae`` workdir or its checkpoints dir; None if not recorded."""
+    for d in (os.fspath(workdir), os.path.dirname(os.path.normpath(os.fspath(workdir)))):
+        fn = os.path.join(d, LATENT_STATS_FILE)
+        if os.path.exists(fn):
+            with open(fn) as f:
+                return float(json.load(f)["scale_factor"])
+    return None
 
 
 def _is_main() -> bool:
