@@ -184,6 +184,7 @@ def train(**kw) -> mlc.ConfigDict:
         shard_min_bytes=4 << 20,
         shard_rules=(),  # ((regex, "replicate" | "fsdp" | (axis|None, ...)), ...)
         nonfinite="raise",  # raise | skip
+        time_limit_s=0.0,  # wall-clock budget of one run: save and exit after it (resume continues); 0 = none
         log_every=50,
         ckpt_every=1000,
         keep_last=2,

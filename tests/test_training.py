@@ -267,6 +267,22 @@ def test_sigkill_and_resume_is_bitwise_exact(tiny_dataset, tmp_path):
         np.testing.assert_array_equal(a[k], b[k], err_msg=f"{k} (killed after step {killed_at})")
 
 
+def test_time_limit_saves_and_resume_continues(tiny_dataset, tmp_path):
+    """train.time_limit_s: a run out of wall-clock budget checkpoints and exits; the same command
+    resumes from there (what a 10-minute GPU call needs)."""
+    from uva_jax.training import checkpoints
+    from uva_jax.training.trainer import train
+
+    cfg = tiny_cfg(tiny_dataset, num_steps=6, log_every=1, ckpt_every=100, time_limit_s=1e-6)
+    out = train(cfg, tmp_path / "wd")
+    assert out["step"] == 1
+    ck = checkpoints.CheckpointManager(tmp_path / "wd" / "checkpoints", save_every=100, async_save=False)
+    assert ck.latest_step() == 1
+    ck.close()
+    cfg.train.time_limit_s = 0.0
+    assert train(cfg, tmp_path / "wd")["step"] == 6
+
+
 def test_resume_on_another_mesh(tiny_dataset, tmp_path):
     """A run checkpointed on an 8-device FSDP mesh resumes on 1 device (and continues)."""
     from uva_jax.training.trainer import train

@@ -314,6 +314,8 @@ def _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at) -> dict[s
 
         pbar = tqdm(total=total, initial=start, desc="train", dynamic_ncols=True)
     step = start
+    limit = float(t.get("time_limit_s", 0) or 0)  # wall-clock budget of this run (0 = none)
+    t_loop = time.perf_counter()
     with _Preempt() as pre:
         while step < total:
             batch_np = next(it)
@@ -359,13 +361,15 @@ def _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at) -> dict[s
             if evaluators and ee and step % ee == 0:
                 for ev in evaluators:
                     writer.write(step, dict(ev(step, state.full_params(), data.normalizers)), prefix="eval")
-            if ckpt.should_save(step) or step == total or pre.flag:
+            out_of_time = limit > 0 and time.perf_counter() - t_loop > limit
+            if ckpt.should_save(step) or step == total or pre.flag or out_of_time:
                 if pending is not None:
                     check(pending)
                     pending = None
                 ckpt.save(step, state=state, params=state.full_params(), data_iter=it, meta=meta, force=True)
-            if pre.flag:
-                log.warning("SIGTERM: saved step %d, exiting", step)
+            if pre.flag or out_of_time:
+                why = "SIGTERM" if pre.flag else f"train.time_limit_s={limit:g} reached"
+                log.warning("%s: saved step %d, exiting (resume with the same command)", why, step)
                 break
     if pending is not None:
         check(pending)
