@@ -1,0 +1,48 @@
+"""launch/ckpt_parts.py: a run dir through numbered size-limited parts and back, byte-exact;
+only the newest checkpoint step with --latest-only; clear refusals."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _mod():
+    spec = importlib.util.spec_from_file_location("ckpt_parts", ROOT / "launch" / "ckpt_parts.py")
+    m = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(m)
+    return m
+
+
+def test_pack_unpack_roundtrip(tmp_path):
+    cp = _mod()
+    run = tmp_path / "run"
+    rng = np.random.default_rng(0)
+    files = {"metrics.jsonl": rng.bytes(1000), "checkpoints/10/state/a": rng.bytes(30_000),
+             "checkpoints/20/state/a": rng.bytes(30_000), "checkpoints/20/meta": b"{}"}  # fmt: skip
+    for name, data in files.items():
+        (run / name).parent.mkdir(parents=True, exist_ok=True)
+        (run / name).write_bytes(data)
+    parts = cp.pack(run, tmp_path / "out", part_mib=16 / 1024, max_parts=8)  # 16 KiB parts
+    assert len(parts) >= 4 and all(p.stat().st_size <= 16 << 10 for p in parts)
+    dest = cp.unpack(tmp_path / "out", tmp_path / "back")
+    for name, data in files.items():
+        assert (dest / name).read_bytes() == data
+
+    cp.pack(run, tmp_path / "out2", part_mib=16 / 1024, latest_only=True)
+    back = cp.unpack(tmp_path / "out2", tmp_path / "back2")
+    assert (
+        not (back / "checkpoints/10").exists()
+        and (back / "checkpoints/20/state/a").read_bytes() == files["checkpoints/20/state/a"]
+    )
+
+    with pytest.raises(SystemExit, match="limit 2"):
+        cp.pack(run, tmp_path / "out3", part_mib=16 / 1024, max_parts=2)
+    (tmp_path / "out" / "run.tar.part001").unlink()
+    with pytest.raises(SystemExit, match="part .*part001 missing"):
+        cp.unpack(tmp_path / "out", tmp_path / "back3")
