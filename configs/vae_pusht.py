@@ -98,6 +98,7 @@ def get_config(arg: str | None = None):
             async_save=True,
             progress=True,
             prefetch=2,
+            time_limit_s=0.0,  # wall-clock budget of one run (save and stop; resume continues)
         )
     )
     if variant == "tiny":

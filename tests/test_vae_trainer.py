@@ -197,6 +197,13 @@ def test_latent_scale_factor_recorded_and_used(trained):
     assert _resolve_vae_scale(cfg).model.vae.scale_factor == pytest.approx(0.2325)
 
 
+def test_time_limit_saves_and_resume_continues(dataset, tmp_path):
+    wd = tmp_path / "wd"
+    assert vt.train_vae(micro_config(steps=5, save_every=100, time_limit_s=1e-9), dataset, wd)["step"] == 1
+    res = vt.train_vae(micro_config(steps=5, save_every=100), dataset, wd)
+    assert res["step"] == 5 and res["resumed_from"] == 1
+
+
 def test_configs_match_their_uva_models():
     for variant in ("paper", "small", "tiny"):
         c = vt.parse_config(load_config(str(ROOT / f"configs/vae_pusht.py:{variant}")))

@@ -127,6 +127,7 @@ class TrainConfig:
     async_save: bool = True
     progress: bool = True
     prefetch: int = 2
+    time_limit_s: float = 0.0  # wall-clock budget of one run: save and stop after it (0 = none)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -774,6 +775,7 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
         )
         step = start
         disc_on = cfg.loss.use_disc
+        t_loop = time.perf_counter()
         while step < tc.steps:
             frames = fns.put_batch(prefetch.get())
             gan = disc_on and step >= cfg.loss.disc_start
@@ -789,6 +791,12 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
             if step % max(1, tc.save_every) == 0 and step < tc.steps:
                 flush(step)
                 save(step, force=False)
+            if tc.time_limit_s > 0 and time.perf_counter() - t_loop > tc.time_limit_s and step < tc.steps:
+                print(
+                    f"train.time_limit_s={tc.time_limit_s:g} reached at step {step}: saving, resume continues",
+                    flush=True,
+                )
+                break
         bar.close()
         flush(step)
         if not last_eval or step == start:
