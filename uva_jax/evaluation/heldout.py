@@ -30,12 +30,11 @@ class Loaded:
     meta: dict[str, Any]
 
 
-def load_checkpoint(path: str | os.PathLike) -> Loaded:
-    """Model, EMA params, action normaliser and :class:`WindowSpec` of a checkpoint (a
-    ``checkpoints/`` dir -> newest readable step, or a step dir)."""
+def read_model(path: str | os.PathLike) -> tuple[dict[str, Any], Any, Any]:
+    """``(meta, UVA model, EMA params)`` of a checkpoint (a ``checkpoints/`` dir -> newest
+    readable step, or a step dir)."""
     from uva_jax.config import uva_config_from_dict
     from uva_jax.models.uva import UVA
-    from uva_jax.serving.policy import as_normalizer
     from uva_jax.training import checkpoints
 
     path = os.path.abspath(os.fspath(path))  # orbax wants absolute paths
@@ -43,7 +42,15 @@ def load_checkpoint(path: str | os.PathLike) -> Loaded:
     if "model" not in meta:
         raise ValueError(f"checkpoint {path}: meta has no 'model' (keys: {sorted(meta)})")
     model = UVA(uva_config_from_dict(meta["model"]))
-    params = checkpoints.restore_params(path, target=model.abstract_params())
+    return meta, model, checkpoints.restore_params(path, target=model.abstract_params())
+
+
+def load_checkpoint(path: str | os.PathLike) -> Loaded:
+    """Model, EMA params, action normaliser and :class:`WindowSpec` of a checkpoint (a
+    ``checkpoints/`` dir -> newest readable step, or a step dir)."""
+    from uva_jax.serving.policy import as_normalizer
+
+    meta, model, params = read_model(path)
     data_cfg = dict((meta.get("config") or {}).get("data") or {})
     needed = ("horizon", "pad_before", "pad_after", "frame_stride", "frame_offset", "shift_action")
     missing = [k for k in needed if k not in data_cfg]
@@ -52,6 +59,14 @@ def load_checkpoint(path: str | os.PathLike) -> Loaded:
     spec = WindowSpec.from_configs(data_cfg, model.config)
     norm = (meta.get("normalizers") or {}).get("action")
     return Loaded(model, params, as_normalizer(norm) if norm is not None else None, spec, data_cfg, meta)
+
+
+def resolve_split(ld: Loaded, data: str | None, split: str | None) -> tuple[str, str]:
+    """The dataset and split to evaluate on: as given, else the checkpoint config's."""
+    data = data or ld.data_cfg.get("path")
+    if not data:
+        raise ValueError("no dataset: pass --data (the checkpoint's config has no data.path)")
+    return data, split or ld.data_cfg.get("val_split", "val")
 
 
 def check_plain_inputs(cfg: Any) -> None:

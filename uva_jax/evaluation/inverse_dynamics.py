@@ -260,10 +260,7 @@ def evaluate_inverse(
     heldout.check_plain_inputs(cfg)
     if not cfg.predict_action:
         raise ValueError("inverse evaluation needs a model with an action head (predict_action=True)")
-    data = data or ld.data_cfg.get("path")
-    if not data:
-        raise ValueError("no dataset: pass --data (the checkpoint's config has no data.path)")
-    split = split or ld.data_cfg.get("val_split", "val")
+    data, split = heldout.resolve_split(ld, data, split)
     w, info = heldout.heldout_windows(data, split, ld.spec, windows, seed)
     if "actions" not in w:
         raise ValueError(f"{data} split {split!r}: windows have no actions")

@@ -719,14 +719,10 @@ def format_table(result: Mapping[str, Any]) -> str:
 
 def load_uva(path: str | Path) -> tuple[Any, Any, dict[str, Any], dict[str, int]]:
     """(model, EMA params, normalizers, data window) of a training checkpoint."""
-    from uva_jax.config import uva_config_from_dict
-    from uva_jax.models.uva import UVA
+    from uva_jax.evaluation.heldout import read_model
     from uva_jax.serving.policy import window_from_config
-    from uva_jax.training import checkpoints
 
-    meta = checkpoints.read_meta(path)
-    if "model" not in meta or "normalizers" not in meta:
-        raise ValueError(f"checkpoint {path}: meta has no 'model' / 'normalizers' (keys: {sorted(meta)})")
-    model = UVA(uva_config_from_dict(meta["model"]))
-    params = checkpoints.restore_params(path, target=model.abstract_params())
+    meta, model, params = read_model(path)
+    if "normalizers" not in meta:
+        raise ValueError(f"checkpoint {path}: meta has no 'normalizers' (keys: {sorted(meta)})")
     return model, params, meta["normalizers"], window_from_config(meta.get("config", {}))

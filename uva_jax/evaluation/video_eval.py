@@ -178,10 +178,7 @@ def evaluate_video(
     heldout.check_plain_inputs(cfg)
     if not cfg.predict_video:
         raise ValueError("video evaluation needs a model with a video head (predict_video=True)")
-    data = data or ld.data_cfg.get("path")
-    if not data:
-        raise ValueError("no dataset: pass --data (the checkpoint's config has no data.path)")
-    split = split or ld.data_cfg.get("val_split", "val")
+    data, split = heldout.resolve_split(ld, data, split)
     w, info = heldout.heldout_windows(data, split, ld.spec, clips, seed)
     hist, real = w["history_frames"], w["future_frames"]
     n = len(real)
