@@ -16,7 +16,8 @@ Rows, per config (``configs/uva_pusht.py:<variant>``) and dtype (``model.compute
 
 Median / p90 / min ms over ``--reps`` timed calls after ``--warmup`` untimed ones (the first call
 compiles; its compile time is reported). ``--profile DIR`` writes a jax.profiler trace of a few
-policy calls (first config and dtype, B=1). CPU smoke run: ``--configs tiny --reps 2``.
+policy calls (first config and dtype, B=1) and prints
+where the device time goes (``benchmarks/kernel_profile.py``). CPU smoke run: ``--configs tiny --reps 2``.
 """
 
 from __future__ import annotations
@@ -34,8 +35,11 @@ import jax
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for _p in (str(ROOT), str(ROOT / "benchmarks")):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
+
+import kernel_profile  # noqa: E402  (benchmarks/kernel_profile.py)
 
 from uva_jax.configs_io import load_config, model_config  # noqa: E402
 from uva_jax.data.transforms import MinMaxNormalizer  # noqa: E402
@@ -205,6 +209,13 @@ def main(argv=None) -> int:
     device = dev.platform if kind in ("", dev.platform) else f"{dev.platform} {kind}"
     rows: list[dict] = []
     rng = np.random.default_rng(0)
+
+    def dump() -> None:  # after every row, so a run cut off at its time limit keeps what it measured
+        if args.json:
+            Path(args.json).write_text(
+                json.dumps({"device": device, "jax": jax.__version__, "reps": args.reps, "rows": rows}, indent=1)
+            )
+
     profiled = False
     for variant in csv(args.configs):
         exp = load_config(f"{args.config_file}:{variant}")
@@ -233,19 +244,20 @@ def main(argv=None) -> int:
                         r = time_streaming(pol, b, n_action_steps, args.reps, args.warmup)
                         rows.append({**common, "what": "streaming", "batch": b, "steps": steps, **r})
                         print(f"  {rows[-1]}", file=sys.stderr)
-                    if args.profile and not profiled:
-                        Path(args.profile).mkdir(parents=True, exist_ok=True)
-                        with jax.profiler.trace(args.profile):
-                            for i in range(3):
-                                with jax.profiler.TraceAnnotation(f"policy_infer_{i}"):
-                                    pol.infer(obs, key=i)
+                    if args.profile and not profiled and b == 1:
+                        summary = kernel_profile.profile_calls(lambda o=obs, q=pol: q.infer(o, key=0), 3, args.profile)
+                        if summary:
+                            rows[-2 if not args.no_streaming else -1]["profile"] = summary
+                            print(f"  profile ({variant} {dname} B=1, {steps} steps, per call):", file=sys.stderr)
+                            print(kernel_profile.format_summary(summary), file=sys.stderr)
                         profiled = True
-                        print(f"  profiler trace -> {args.profile}", file=sys.stderr)
+                    dump()
                 del pol
             if args.breakdown:
                 for r in breakdown(model, params, 1, csv(args.steps, int), args.reps):
                     rows.append({**common, "what": "part:" + r.pop("part"), "batch": 1, "steps": "", **r})
                     print(f"  {rows[-1]}", file=sys.stderr)
+                dump()
             if not args.no_video and cfg.predict_video:
                 b, s = args.video_batch, cfg.image_size
                 obs = {"history_frames": jax.numpy.asarray(rng.integers(0, 256, (b, cfg.n_history, s, s, 3), np.uint8))}
@@ -262,6 +274,7 @@ def main(argv=None) -> int:
                         }
                     )
                     print(f"  {rows[-1]}", file=sys.stderr)
+                    dump()
 
     print(f"device: {device} | jax {jax.__version__} | reps {args.reps} | random weights")
     head = f"{'config':<7}{'dtype':<6}{'what':<19}{'B':>4}{'steps':>7}{'iters':>6}"
@@ -272,10 +285,7 @@ def main(argv=None) -> int:
             f"{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['min_ms']:>9.2f}{r.get('compile_s', 0.0):>11.1f}"
             f"{r.get('encoded_frames', ''):>7}"
         )
-    if args.json:
-        Path(args.json).write_text(
-            json.dumps({"device": device, "jax": jax.__version__, "reps": args.reps, "rows": rows}, indent=1)
-        )
+    dump()
     return 0
 
 

@@ -22,6 +22,9 @@ import time
 import jax
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import kernel_profile  # noqa: E402
+
 from uva_jax.configs_io import load_config
 from uva_jax.training import sharding
 from uva_jax.training.metrics import model_flops, peak_flops, step_flops
@@ -30,6 +33,13 @@ from uva_jax.training.trainer import Setup
 
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+def dev_memory() -> float | None:
+    """Peak bytes in use on device 0 (GiB) since the process started; None where not reported."""
+    stats = jax.local_devices()[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    return peak / 2**30 if peak else None
 
 
 def synthetic_batch(model_cfg, b: int, inputs: str, seed: int = 0) -> dict[str, np.ndarray]:
@@ -47,7 +57,16 @@ def synthetic_batch(model_cfg, b: int, inputs: str, seed: int = 0) -> dict[str, 
     return out
 
 
-def bench(config: str, batch: int, steps: int, dtype: str, inputs: str, dispatch: str = "switch", overrides=()) -> dict:
+def bench(
+    config: str,
+    batch: int,
+    steps: int,
+    dtype: str,
+    inputs: str,
+    dispatch: str = "switch",
+    overrides=(),
+    profile_dir: str | None = None,
+) -> dict:
     cfg = load_config(f"configs/uva_pusht.py:{config}", list(overrides))
     cfg.model.mode_dispatch = dispatch
     cfg.model.compute_dtype = dtype
@@ -75,7 +94,20 @@ def bench(config: str, batch: int, steps: int, dtype: str, inputs: str, dispatch
             state, m = compiled(state, gb)
             jax.block_until_ready(m["loss"])
             times.append(time.perf_counter() - t0)
+        profile = None
+        if profile_dir:
+            holder = [state]
+
+            def one_step():
+                holder[0], mm = compiled(holder[0], gb)
+                jax.block_until_ready(mm["loss"])
+
+            tag = f"{config}_{dtype}_{inputs}_{len(os.listdir(profile_dir)) if os.path.isdir(profile_dir) else 0}"
+            profile = kernel_profile.profile_calls(one_step, 2, os.path.join(profile_dir, tag))
+            if profile:
+                _log(f"  [{config} {dtype} {inputs}] profile (per step):\n{kernel_profile.format_summary(profile)}")
     med = float(np.median(times))
+    mem = dev_memory()
     peak = peak_flops()
     mflops = model_flops(s.model, batch)
     return {
@@ -92,6 +124,9 @@ def bench(config: str, batch: int, steps: int, dtype: str, inputs: str, dispatch
         "mfu": (mflops / med / (peak * s.mesh.size)) if (mflops and peak) else None,
         "compile_s": compile_s,
         "devices": s.mesh.size,
+        "peak_gib": mem,
+        "overrides": list(overrides),
+        "profile": profile,
     }
 
 
@@ -105,35 +140,55 @@ def main() -> None:
     p.add_argument("--dispatch", default="switch", help="mode dispatch(es): switch,masked")
     p.add_argument("--json", default=None)
     p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        help="extra row set: comma-separated k=v overrides on top of --set (repeatable; '' = none)",
+    )
+    p.add_argument("--profile", default=None, help="trace 2 steps per row into DIR and print where time goes")
     args = p.parse_args()
     dev = jax.devices()[0]
     print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()} | jax {jax.__version__}")
     rows = []
     hdr = f"{'config':<7}{'dispatch':<9}{'dtype':<10}{'inputs':<9}{'B':>4}{'step ms':>10}{'p90 ms':>9}"
-    print(hdr + f"{'samples/s':>11}{'TFLOP':>8}{'MFU':>7}{'compile s':>11}")
+    print(hdr + f"{'samples/s':>11}{'TFLOP':>8}{'MFU':>7}{'GiB':>7}{'compile s':>11}  variant")
+    variants = [[kv for kv in v.split(",") if kv] for v in (args.variant or [""])]
     combos = [
-        (c, d, dt, inp)
+        (c, d, dt, inp, var)
         for c in args.configs.split(",")
+        for var in variants
         for d in args.dispatch.split(",")
         for dt in args.dtypes.split(",")
         for inp in args.inputs.split(",")
     ]
-    for c, d, dt, inp in combos:
+    for c, d, dt, inp, var in combos:
+        label = ",".join(var) or "-"
         try:
-            r = bench(c, args.batch, args.steps, dt, inp, d, args.set)
+            r = bench(c, args.batch, args.steps, dt, inp, d, [*args.set, *var], args.profile)
         except Exception as e:  # e.g. out of memory: report it and go on with the other rows
             print(
-                f"{c:<7}{d:<9}{dt:<10}{inp:<9}{args.batch:>4}  FAILED: {type(e).__name__}: {str(e)[:200]}", flush=True
+                f"{c:<7}{d:<9}{dt:<10}{inp:<9}{args.batch:>4}  FAILED ({label}): {type(e).__name__}: {str(e)[:200]}",
+                flush=True,
             )
             rows.append(
-                {"config": c, "dispatch": d, "dtype": dt, "inputs": inp, "batch": args.batch, "error": str(e)[:500]}
+                {
+                    "config": c,
+                    "dispatch": d,
+                    "dtype": dt,
+                    "inputs": inp,
+                    "batch": args.batch,
+                    "overrides": [*args.set, *var],
+                    "error": str(e)[:500],
+                }
             )
             continue
         rows.append(r)
         mfu = f"{r['mfu'] * 100:.1f}%" if r["mfu"] else "-"
+        gib = f"{r['peak_gib']:.1f}" if r["peak_gib"] else "-"
         print(
             f"{c:<7}{d:<9}{dt:<10}{inp:<9}{r['batch']:>4}{r['step_ms']:>10.1f}{r['p90_ms']:>9.1f}"
-            f"{r['samples_per_s']:>11.1f}{r['tflops_per_step']:>8.2f}{mfu:>7}{r['compile_s']:>11.1f}",
+            f"{r['samples_per_s']:>11.1f}{r['tflops_per_step']:>8.2f}{mfu:>7}{gib:>7}{r['compile_s']:>11.1f}  {label}",
             flush=True,
         )
         if args.json:  # after every row, so a run cut off at its time limit keeps what it measured

@@ -220,6 +220,42 @@ def test_attention_kernel_choice():
         uva_config_from_dict({"trunk": {"attention": "flash"}})
 
 
+def test_dropout_rng_option():
+    """trunk.dropout_rng=rbg: training forward draws other (but deterministic) dropout masks; eval
+    (no key) is unchanged; an unknown value is a clear config error."""
+    import dataclasses
+
+    import jax.numpy as jnp
+    import numpy as np
+    from flax import nnx
+
+    from uva_jax.config import uva_config_from_dict
+    from uva_jax.configs_io import load_config, model_config
+    from uva_jax.models.trunk import Trunk, TrunkInputs
+
+    cfg = model_config(load_config("configs/uva_pusht.py:tiny"))
+    rbg = dataclasses.replace(cfg, trunk=dataclasses.replace(cfg.trunk, dropout_rng="rbg"))
+    t_a, t_b = Trunk(cfg, rngs=nnx.Rngs(0)), Trunk(rbg, rngs=nnx.Rngs(0))
+    n, s = cfg.n_future, cfg.tokens_per_frame
+    r = np.random.default_rng(0)
+    c = cfg.vae.z_channels
+    inp = TrunkInputs(
+        future=jnp.asarray(r.normal(size=(2, n, s, c)), jnp.float32),
+        history=jnp.asarray(r.normal(size=(2, cfg.n_history, s, c)), jnp.float32),
+        future_keep=True,
+        history_real=True,
+        actions=jnp.asarray(r.normal(size=(2, cfg.n_actions, cfg.act_dim)), jnp.float32),
+        actions_real=True,
+    )
+    k = jax.random.key(1)
+    np.testing.assert_array_equal(np.asarray(t_a(inp)), np.asarray(t_b(inp)))  # eval: same
+    za, zb, zb2 = t_a(inp, k), t_b(inp, k), t_b(inp, k)
+    np.testing.assert_array_equal(np.asarray(zb), np.asarray(zb2))  # deterministic per key
+    assert not np.allclose(np.asarray(za), np.asarray(zb))  # other masks
+    with pytest.raises(ValueError, match="trunk.dropout_rng"):
+        uva_config_from_dict({"trunk": {"dropout_rng": "philox"}})
+
+
 def test_model_flops_closed_form():
     """training.metrics.model_flops: 3 x (2 * matmul params per token/row + attention) per sample."""
     import numpy as np

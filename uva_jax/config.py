@@ -87,6 +87,10 @@ class TrunkConfig:
     # attention also in training, WITHOUT attention-probability dropout (a speed option, listed in
     # docs/FIDELITY.md); "xla" = always XLA. Off GPU, and in fp32, everything runs on XLA.
     attention: str = "auto"
+    # PRNG behind the blocks' dropout masks: "threefry" (JAX's default; identical on any mesh) or
+    # "rbg" (XLA's RngBitGenerator, Philox on GPUs: far fewer integer ops per random bit, a speed
+    # option; masks differ from threefry's, and may differ between shardings).
+    dropout_rng: str = "threefry"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -231,6 +235,8 @@ class UVAConfig:
                 err("modes", f"{bad} need a video head but predict_video=False")
         if self.trunk.attention not in ("auto", "cudnn", "xla"):
             err("trunk.attention", f"unsupported {self.trunk.attention!r} (auto | cudnn | xla)")
+        if self.trunk.dropout_rng not in ("threefry", "rbg"):
+            err("trunk.dropout_rng", f"unsupported {self.trunk.dropout_rng!r} (threefry | rbg)")
         if self.compute_dtype not in ("float32", "bfloat16", "float16"):
             err("compute_dtype", f"unsupported {self.compute_dtype!r}")
         if self.mode_dispatch not in ("switch", "masked"):

@@ -4,6 +4,8 @@
 #
 #   bash benchmarks/device/suite.sh train_step    # issue 5: official PyTorch step + ours, same card
 #   bash benchmarks/device/suite.sh latency       # issue 6: official predict_action + our policy
+#   env: T_OFFICIAL, T_OURS (s), CONFIGS, INPUTS, DISPATCH, DTYPES, EXTRA (more benchmark flags, e.g.
+#   "--variant model.trunk.attention=cudnn --profile /tmp/prof"; a profile trace under /tmp/prof* comes back)
 #
 # Needs (carried): .wheels from launch/fetch_device_wheels.sh; .official from
 # benchmarks/official/fetch_official.sh + fetch_wheels.sh (the official code, random weights).
@@ -29,7 +31,7 @@ case $stage in
       --batch 32 --json "$OUT/official_train_step.json"
     run ours ${T_OURS:-400} python benchmarks/train_step.py --configs ${CONFIGS:-paper,small} --batch 32 \
       --dtypes bfloat16 --inputs ${INPUTS:-latents,frames} --dispatch ${DISPATCH:-masked} \
-      --json "$OUT/train_step.json"
+      --json "$OUT/train_step.json" ${EXTRA:-}
     ;;
   latency)
     run official ${T_OFFICIAL:-200} python benchmarks/official/policy_latency.py --repo .official/unified_video_action \
@@ -39,3 +41,7 @@ case $stage in
     ;;
   *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac
+# the newest profiler trace (if any was taken with --profile), small enough to come back
+t=$(find /tmp/prof* -name 'perfetto_trace.json.gz' -size -15M 2>/dev/null | head -1)
+[ -n "$t" ] && cp "$t" "$OUT/trace_${stage}.json.gz"
+true

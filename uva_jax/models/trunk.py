@@ -116,6 +116,9 @@ class Trunk(nnx.Module):
         return history
 
     def _run_blocks(self, blocks: nnx.List, x: Array, key: Array | None) -> Array:
+        if key is not None and self.cfg.trunk.dropout_rng == "rbg":
+            # an rbg-typed key: every split / bernoulli below it draws through RngBitGenerator
+            key = jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
         keys = split_or_none(key, len(blocks))
         for blk, k in zip(blocks, keys, strict=True):
             if self.cfg.trunk.remat:
