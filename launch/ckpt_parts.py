@@ -5,7 +5,8 @@
     python launch/ckpt_parts.py unpack PARTS_DIR DEST_DIR
 
 ``--latest-only`` keeps only the newest step of every ``checkpoints/`` directory (what a resume
-needs). Parts are ``run.tar.part000``, ``run.tar.part001``, ... plus ``run.tar.sha256``; unpack
+needs); ``--serving-only`` also drops each step's ``state`` item (params, EMA and optimizer moments)
+where the step has its own EMA ``params`` item: what evaluation and export read, a quarter of the size. Parts are ``run.tar.part000``, ``run.tar.part001``, ... plus ``run.tar.sha256``; unpack
 checks the checksum and refuses incomplete sets with a message naming the missing part.
 """
 
@@ -26,7 +27,13 @@ def _step_dirs(ckpt: Path) -> list[Path]:
 
 
 def pack(
-    run_dir: str | Path, out_dir: str | Path, *, part_mib: float = 15, max_parts: int = 8, latest_only: bool = False
+    run_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    part_mib: float = 15,
+    max_parts: int = 8,
+    latest_only: bool = False,
+    serving_only: bool = False,
 ) -> list[Path]:
     run, out = Path(run_dir), Path(out_dir)
     if not run.is_dir():
@@ -36,6 +43,10 @@ def pack(
         for ck in run.rglob("checkpoints"):
             if ck.is_dir():
                 skip.update(_step_dirs(ck)[:-1])
+    if serving_only:  # evaluation / export need the EMA ``params`` and ``meta`` items, not the train state
+        for ck in run.rglob("checkpoints"):
+            if ck.is_dir():
+                skip.update(d / "state" for d in _step_dirs(ck) if (d / "state").exists() and (d / "params").exists())
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w") as tar:
         tar.add(run, arcname=".", filter=lambda ti: None if any((run / ti.name).resolve() == s.resolve() or
@@ -89,13 +100,16 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument("--part-mib", type=float, default=15)
     a.add_argument("--max-parts", type=int, default=8)
     a.add_argument("--latest-only", action="store_true")
+    a.add_argument(
+        "--serving-only", action="store_true", help="drop each step's train-state item where it has a params item"
+    )
     b = sub.add_parser("unpack")
     b.add_argument("parts_dir")
     b.add_argument("dest_dir")
     args = p.parse_args(argv)
     if args.cmd == "pack":
         paths = pack(args.run_dir, args.out_dir, part_mib=args.part_mib, max_parts=args.max_parts,
-                     latest_only=args.latest_only)  # fmt: skip
+                     latest_only=args.latest_only, serving_only=args.serving_only)  # fmt: skip
         print(f"packed {args.run_dir} into {len(paths)} part(s) in {args.out_dir}")
     else:
         print(f"unpacked into {unpack(args.parts_dir, args.dest_dir)}")

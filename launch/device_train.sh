@@ -11,7 +11,10 @@
 #
 #   device: BUDGET_S=480 bash launch/device_train.sh       (carry: .wheels .run_in)
 # Env: EPISODES (2000), GEN_BATCH (1000), DATA / RUN (/tmp/data/TASK, /tmp/run), SKIP_INSTALL, UVA_CONFIG (configs/uva_pusht.py:small), VAE_CONFIG (configs/vae_pusht.py:small),
-#      VAE_STEPS (20000), UVA_STEPS (30000), TASK (pusht), EXTRA (more --config.x=y for uva-train).
+#      VAE_STEPS (20000), UVA_STEPS (30000), TASK (pusht), EXTRA (more --config.x=y for uva-train),
+#      VAE_BUDGET_S (one-call runs: VAE seconds, then UVA on what it reached), EVAL_EPISODES (0: none;
+#      N: uva-eval policy on N MJX seeds from 100000 here, into $OUT/eval), EVAL_RESERVE_S (seconds
+#      kept for it), PACK (resume | serving: EMA params + meta only).
 set -euo pipefail
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -22,7 +25,7 @@ if [ -z "${SKIP_INSTALL:-}" ]; then
   python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .wheels/*.whl 2>&1 | tail -1 || true
   export PYTHONPATH=$PWD:/tmp/site
 fi
-nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/card.txt" || true
+{ nvidia-smi --query-gpu=name --format=csv,noheader || true; } | tee -a "$OUT/log.txt"  # (files back: 8 at most)
 DATA=${DATA:-/tmp/data/${TASK:-pusht}}
 RUN=${RUN:-/tmp/run}
 if [ ! -f "$DATA/metadata.json" ]; then
@@ -34,22 +37,31 @@ if [ -f .run_in/run.tar.sha256 ] && [ ! -d "$RUN" ]; then
 fi
 mkdir -p "$RUN"
 left() { echo $(( BUDGET_S - (SECONDS - t0) )); }
-vae_done() { python - "$RUN/vae" "${VAE_STEPS:-20000}" <<'PY'
+vae_done() { python - "$RUN/vae" "${VAE_STEPS:-20000}" "${VAE_BUDGET_S:-}" <<'PY'
 import sys, json, os
 fn = os.path.join(sys.argv[1], "latent_stats.json")
-print(int(os.path.exists(fn) and json.load(open(fn))["step"] >= int(sys.argv[2])))
+# with VAE_BUDGET_S (one-call runs) the VAE counts as done once it has trained for its budget
+print(int(os.path.exists(fn) and (bool(sys.argv[3]) or json.load(open(fn))["step"] >= int(sys.argv[2]))))
 PY
 }
 if [ "$(vae_done)" != 1 ] && [ "$(left)" -gt 60 ]; then
+  vae_limit=$(( $(left) - 40 ))
+  if [ -n "${VAE_BUDGET_S:-}" ] && [ "$VAE_BUDGET_S" -lt "$vae_limit" ]; then vae_limit=$VAE_BUDGET_S; fi
   python -m uva_jax.cli.train_vae --config "${VAE_CONFIG:-configs/vae_pusht.py:small}" --data "$DATA" \
-    --workdir "$RUN/vae" --config.train.steps="${VAE_STEPS:-20000}" --config.train.time_limit_s="$(( $(left) - 40 ))" \
-    2>&1 | tail -5 | tee -a "$OUT/log.txt"
+    --workdir "$RUN/vae" --config.train.steps="${VAE_STEPS:-20000}" --config.train.time_limit_s="$vae_limit" \
+    --config.train.progress=False 2>&1 | tail -5 | tee -a "$OUT/log.txt"
 fi
 if [ "$(vae_done)" = 1 ] && [ "$(left)" -gt 120 ]; then
   python -m uva_jax.cli.train --config "${UVA_CONFIG:-configs/uva_pusht.py:small}" --workdir "$RUN/uva" \
     --config.data.path="$DATA" --config.train.vae_checkpoint="$RUN/vae" \
-    --config.train.num_steps="${UVA_STEPS:-30000}" --config.train.time_limit_s="$(( $(left) - 60 ))" \
+    --config.train.num_steps="${UVA_STEPS:-30000}" --config.train.time_limit_s="$(( $(left) - 60 - ${EVAL_RESERVE_S:-0} ))" \
     --config.train.progress=False ${EXTRA:-} 2>&1 | tail -8 | tee -a "$OUT/log.txt"
 fi
-python launch/ckpt_parts.py pack "$RUN" "$OUT" --latest-only --part-mib 15 --max-parts 4  # files back: 64 MiB in all
+if [ "${EVAL_EPISODES:-0}" -gt 0 ] && [ -d "$RUN/uva/checkpoints" ]; then  # MJX policy eval on this GPU
+  timeout "$(( $(left) - 25 ))" python -m uva_jax.cli.eval policy --checkpoint "$RUN/uva/checkpoints" \
+    --episodes "$EVAL_EPISODES" --videos 1 --no-progress --out "$OUT/eval" 2>&1 | tail -4 | tee -a "$OUT/log.txt" || true
+fi
+# files back: 64 MiB in all. PACK=serving drops the train state (EMA params + meta only: evaluation)
+python launch/ckpt_parts.py pack "$RUN" "$OUT" --latest-only --part-mib 15.9 --max-parts 4 \
+  $([ "${PACK:-resume}" = serving ] && echo --serving-only)
 echo "device_train: $(( SECONDS - t0 )) s this call" | tee -a "$OUT/log.txt"

@@ -41,6 +41,13 @@ def test_pack_unpack_roundtrip(tmp_path):
         and (back / "checkpoints/20/state/a").read_bytes() == files["checkpoints/20/state/a"]
     )
 
+    (run / "checkpoints/20/params").mkdir()
+    (run / "checkpoints/20/params/p").write_bytes(b"ema")
+    cp.pack(run, tmp_path / "out4", part_mib=16 / 1024, latest_only=True, serving_only=True)
+    back = cp.unpack(tmp_path / "out4", tmp_path / "back4")
+    assert not (back / "checkpoints/20/state").exists()
+    assert (back / "checkpoints/20/params/p").read_bytes() == b"ema" and (back / "checkpoints/20/meta").exists()
+
     with pytest.raises(SystemExit, match="limit 2"):
         cp.pack(run, tmp_path / "out3", part_mib=16 / 1024, max_parts=2)
     (tmp_path / "out" / "run.tar.part001").unlink()

@@ -53,6 +53,19 @@ def _sources(data_cfg: Any) -> list[tuple[str, float, str]]:
     return out
 
 
+def dataset_frame_size(data_cfg: Any) -> int | None:
+    """Square frame size of the first training source's ``frames`` (from its metadata), or None
+    when the config names no dataset or the frames are not square images."""
+    try:
+        path = _sources(data_cfg)[0][0]
+    except ValueError:
+        return None
+    shape = open_dataset(path, "train").schema.get("frames", {}).get("shape")
+    if not shape or len(shape) != 4 or shape[1] != shape[2]:
+        return None
+    return int(shape[1])
+
+
 def augment_config(data_cfg: Any) -> AugmentConfig | None:
     a = data_cfg.get("augment", None)
     if a is None or not a.get("enabled", True):
