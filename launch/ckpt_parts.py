@@ -6,7 +6,8 @@
 
 ``--latest-only`` keeps only the newest step of every ``checkpoints/`` directory (what a resume
 needs); ``--serving-only`` also drops each step's ``state`` item (params, EMA and optimizer moments)
-where the step has its own EMA ``params`` item: what evaluation and export read, a quarter of the size. Parts are ``run.tar.part000``, ``run.tar.part001``, ... plus ``run.tar.sha256``; unpack
+where the step has its own EMA ``params`` item: what evaluation and export read, a quarter of the size.
+Parts are ``run.tar.part000``, ``run.tar.part001``, ... plus ``run.tar.sha256``; unpack
 checks the checksum and refuses incomplete sets with a message naming the missing part.
 """
 

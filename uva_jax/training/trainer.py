@@ -231,7 +231,9 @@ def _adopt_frame_size(cfg: Any) -> Any:
     size = inputs.dataset_frame_size(cfg.data)
     if size is None or "image_size" not in cfg.model or int(cfg.model.image_size) == size:
         return cfg
-    log.warning("model.image_size=%s but the dataset's frames are %dx%d: using %d", cfg.model.image_size, size, size, size)
+    log.warning(
+        "model.image_size=%s but the dataset's frames are %dx%d: using %d", cfg.model.image_size, size, size, size
+    )  # noqa: E501
     cfg = cfg.copy_and_resolve_references()
     cfg.model.image_size = size
     return cfg
