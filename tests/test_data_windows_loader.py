@@ -153,3 +153,35 @@ def test_latent_cache_feeds_moments_of_one_variant(tmp_path):
     np.testing.assert_array_equal(
         plain["history_moments"][..., 0, 0, 0], [r["history_frames"][:, 0, 0, 0] for r in ref]
     )
+
+
+def test_window_source_is_thread_safe_and_picklable():
+    """Grain's prefetch threads read windows at once: the episode cache must not race (a
+    shared dict once raised "dictionary changed size during iteration"); values equal serial reads."""
+    import pickle
+    import sys
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    spec = WindowSpec()
+    eps = [episode(40 + 3 * i, seed=i) for i in range(24)]
+    src = _source(eps, spec)
+    order = np.random.default_rng(0).integers(0, len(src), 3000)
+    serial = [src[int(i)]["actions"] for i in order]
+
+    class SlowList(list):  # a decode that releases the GIL, as the array-record reader does
+        def __getitem__(self, i):
+            time.sleep(1e-4)
+            return list.__getitem__(self, i)
+
+    src2 = pickle.loads(pickle.dumps(src))  # fresh lock, empty cache
+    src2.episodes = SlowList(eps)
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads often: makes the race (if any) show up
+    try:
+        with ThreadPoolExecutor(16) as pool:
+            got = list(pool.map(lambda i: src2[int(i)]["actions"], order))
+    finally:
+        sys.setswitchinterval(old)
+    for a, b in zip(serial, got, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -11,6 +11,7 @@ so the trainer never applies an action loss where there are no actions.
 from __future__ import annotations
 
 import dataclasses
+import threading
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -48,15 +49,30 @@ class WindowSource:
             lengths = [_length(episodes[i]) for i in range(len(episodes))]
         self.index = window_starts(lengths, spec)
         self._cache: dict[int, Any] = {}
+        self._lock = threading.Lock()  # grain's prefetch threads read windows concurrently
+
+    def __getstate__(self) -> dict[str, Any]:  # worker processes: no lock, no cached episodes
+        state = dict(self.__dict__)
+        state.pop("_lock", None)
+        state["_cache"] = {}
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
 
     def __len__(self) -> int:
         return len(self.index)
 
     def _episode(self, e: int) -> Any:
-        ep = self._cache.get(e)
-        if ep is None:
-            ep = self.episodes[e]
-            if len(self._cache) > 8:
+        """Episode ``e`` through a small FIFO cache (a window's neighbours share the decode)."""
+        with self._lock:
+            ep = self._cache.get(e)
+        if ep is not None:
+            return ep
+        ep = self.episodes[e]  # decoded outside the lock: threads decode different episodes at once
+        with self._lock:
+            while len(self._cache) > 8:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[e] = ep
         return ep
