@@ -88,6 +88,7 @@ def head(clip_denoised: bool, width: int = 1024, depth: int = 6, **kw) -> mlc.Co
         temperature=0.95,
         clip_denoised=clip_denoised,
         batch_mul=1,
+        x0_clip=0.0,  # official: no clip of the video x0 prediction (see DiffusionHeadConfig.x0_clip)
     )
     d.update(kw)
     return mlc.ConfigDict(d)
@@ -255,7 +256,7 @@ def tiny_model(**kw) -> mlc.ConfigDict:
     m = model(
         vae=vae(resolution=32, ch=16, ch_mult=(1, 2, 2, 4), norm_groups=8),
         trunk=trunk("mar_base", width=32, encoder_depth=2, decoder_depth=2, num_heads=4),
-        video_head=head(clip_denoised=False, width=32, depth=2, sample_steps="8"),
+        video_head=head(clip_denoised=False, width=32, depth=2, sample_steps="8", x0_clip=5.0),
         action_head=head(clip_denoised=True, width=32, depth=2, sample_steps="8"),
         image_size=32,
         n_history=2,

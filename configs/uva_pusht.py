@@ -41,7 +41,8 @@ def get_config(arg: str | None = None):
         cfg.model = common.model(
             vae=common.vae(resolution=128, ch=32),
             trunk=common.trunk("mar_base", width=192, encoder_depth=4, decoder_depth=4, num_heads=6),
-            video_head=common.head(clip_denoised=False, width=256, depth=3),
+            # x0_clip: a short run's eps error at t~999 would otherwise blow up video sampling
+            video_head=common.head(clip_denoised=False, width=256, depth=3, x0_clip=5.0),
             action_head=common.head(clip_denoised=True, width=256, depth=3),
             action_agg_pool=2,  # 8x8 grid pooled to 2x2: each cell 4x4 tokens, as in the paper model
         )

@@ -131,3 +131,23 @@ def test_sampler_with_exact_eps_recovers_gaussian_target(steps, std_rtol):
     x = jax.jit(lambda k0, k1: gd.p_sample_loop(d, exact, jax.random.normal(k0, (n, 2)), k1))(k0, k1)
     np.testing.assert_allclose(x.mean(0), mu, atol=0.02)
     np.testing.assert_allclose(x.std(0), sigma, rtol=std_rtol)
+
+
+def test_x0_clip_bounds_sampling_from_an_imperfect_eps():
+    """An eps model 20 % off at every step: unclipped cosine-schedule sampling explodes at t~999
+    (x0 = x_t / sqrt(abar) ~ 2e4 x_t); x0_clip keeps every x0 and the sample within the clip."""
+    import jax
+    import jax.numpy as jnp
+
+    from uva_jax.models import diffusion as gd
+
+    d = gd.make_diffusion(1000, "100", "cosine")
+    fn = lambda x, t: jnp.concatenate([1.2 * x, jnp.zeros_like(x)], -1)  # noqa: E731
+    noise = jax.random.normal(jax.random.key(0), (256, 4))
+    first = jnp.full((256,), d.num_steps - 1)
+    raw = gd.p_mean_variance(d, fn(noise, None), noise, first, False)  # the first sampling step
+    assert float(jnp.std(raw["pred_xstart"])) > 1e3 and float(jnp.std(raw["mean"])) > 10.0
+    p = gd.p_mean_variance(d, fn(noise, None), noise, first, False, 5.0)
+    assert float(jnp.abs(p["pred_xstart"]).max()) <= 5.0 and float(jnp.std(p["mean"])) < 1.0
+    clipped = gd.p_sample_loop(d, fn, noise, jax.random.key(1), temperature=0.0, x0_clip=5.0)
+    assert float(jnp.abs(clipped).max()) <= 5.0 + 1e-3

@@ -104,6 +104,11 @@ class DiffusionHeadConfig:
     noise_schedule: str = "cosine"
     temperature: float = 0.95
     clip_denoised: bool = False  # True for actions, False for video tokens (official)
+    # > 0: clip the x0 prediction to [-x0_clip, x0_clip] while sampling (latents have unit std).
+    # Not official (0 = off). With the cosine schedule x0 = (x_t - sqrt(1-a) eps) / sqrt(a) and
+    # sqrt(1/a) ~ 2e4 at t = 999: an eps error that a short run leaves (~20 %) turns the first
+    # sampling step into noise of std ~50. The short-run configs (small, tiny) set 5.
+    x0_clip: float = 0.0
     batch_mul: int = 1  # MAR's diffusion_batch_mul (ignored by the official UVA code; honoured here)
 
 
@@ -235,6 +240,9 @@ class UVAConfig:
                 err("modes", f"{bad} need a video head but predict_video=False")
         if self.trunk.attention not in ("auto", "cudnn", "xla"):
             err("trunk.attention", f"unsupported {self.trunk.attention!r} (auto | cudnn | xla)")
+        for name, h in (("video_head", self.video_head), ("action_head", self.action_head)):
+            if h.x0_clip < 0:
+                err(f"{name}.x0_clip", f"must be >= 0 (0 = off), got {h.x0_clip}")
         if self.trunk.dropout_rng not in ("threefry", "rbg"):
             err("trunk.dropout_rng", f"unsupported {self.trunk.dropout_rng!r} (threefry | rbg)")
         if self.compute_dtype not in ("float32", "bfloat16", "float16"):

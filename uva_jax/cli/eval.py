@@ -140,6 +140,7 @@ def _video_cmd(args: argparse.Namespace) -> int:
         seed=args.seed,
         n_boot=args.n_boot,
         progress=not args.no_progress,
+        x0_clip=args.x0_clip,
     )
     table = format_table(res)
     heldout.write_json(out / "video.json", res)
@@ -268,6 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     v.add_argument("--strip", type=int, default=4, help="clips in strip.png / strip.gif (0: none)")
     v.add_argument("--n-boot", type=int, default=1000)
     v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--x0-clip", type=float, default=None, help="override video_head.x0_clip (0: off, as official)")
     v.add_argument("--out", default="eval_video")
     v.add_argument("--no-progress", action="store_true")
     m = sub.add_parser("mpc", help="two-block forward-dynamics planning (the paper's block-pushing table)")

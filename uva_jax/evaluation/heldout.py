@@ -61,6 +61,13 @@ def load_checkpoint(path: str | os.PathLike) -> Loaded:
     return Loaded(model, params, as_normalizer(norm) if norm is not None else None, spec, data_cfg, meta)
 
 
+def with_video_x0_clip(ld: Loaded, x0_clip: float) -> Loaded:
+    """The same checkpoint with ``video_head.x0_clip`` replaced (a sampling setting, no params)."""
+    cfg = ld.model.config  # replace() re-runs the config's validation
+    cfg = dataclasses.replace(cfg, video_head=dataclasses.replace(cfg.video_head, x0_clip=x0_clip))
+    return dataclasses.replace(ld, model=type(ld.model)(cfg))
+
+
 def resolve_split(ld: Loaded, data: str | None, split: str | None) -> tuple[str, str]:
     """The dataset and split to evaluate on: as given, else the checkpoint config's."""
     data = data or ld.data_cfg.get("path")

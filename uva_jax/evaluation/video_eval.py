@@ -165,8 +165,10 @@ def evaluate_video(
     seed: int = 0,
     n_boot: int = 1000,
     progress: bool = True,
+    x0_clip: float | None = None,
 ) -> dict[str, Any]:
     """All rows (see the module doc) on ``clips`` random windows of ``split``; a JSON-able dict.
+    ``x0_clip``: override the checkpoint's ``video_head.x0_clip`` (None: keep it).
     ``fvd_clips``: the clip layouts FVD is computed for (:data:`CLIP_LAYOUTS`); ``out``: where
     the strip image / gif go (None: not written)."""
     layouts = [str(x) for x in fvd_clips] if fvd else []
@@ -174,6 +176,8 @@ def evaluate_video(
     if bad:
         raise ValueError(f"FVD clip layouts must be in {sorted(CLIP_LAYOUTS)}, got {bad}")
     ld = heldout.load_checkpoint(checkpoint)
+    if x0_clip is not None:
+        ld = heldout.with_video_x0_clip(ld, float(x0_clip))
     model, cfg = ld.model, ld.model.config
     heldout.check_plain_inputs(cfg)
     if not cfg.predict_video:

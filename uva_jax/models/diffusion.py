@@ -166,14 +166,21 @@ def learned_range_log_variance(d: Diffusion, v: Array, t: Array) -> Array:
     return frac * max_log + (1.0 - frac) * min_log
 
 
-def p_mean_variance(d: Diffusion, out: Array, xt: Array, t: Array, clip_denoised: bool) -> dict[str, Array]:
-    """Model output (N, 2C) -> mean, log-variance and x0 prediction of p(x_{t-1} | x_t)."""
+def p_mean_variance(
+    d: Diffusion, out: Array, xt: Array, t: Array, clip_denoised: bool, x0_clip: float = 0.0
+) -> dict[str, Array]:
+    """Model output (N, 2C) -> mean, log-variance and x0 prediction of p(x_{t-1} | x_t).
+
+    ``clip_denoised``: x0 clipped to [-1, 1] (official, actions). ``x0_clip > 0``: x0 clipped to
+    [-x0_clip, x0_clip] (not official; see DiffusionHeadConfig.x0_clip)."""
     c = xt.shape[-1]
     eps, v = out[..., :c], out[..., c:]
     log_var = learned_range_log_variance(d, v, t)
     x0 = predict_xstart_from_eps(d, xt, t, eps)
     if clip_denoised:
         x0 = jnp.clip(x0, -1.0, 1.0)
+    elif x0_clip > 0:
+        x0 = jnp.clip(x0, -x0_clip, x0_clip)
     mean, _, _ = q_posterior_mean_variance(d, x0, xt, t)
     return {"mean": mean, "log_variance": log_var, "pred_xstart": x0}
 
@@ -227,6 +234,7 @@ def p_sample_loop(
     *,
     temperature: float | Array = 1.0,
     clip_denoised: bool = False,
+    x0_clip: float = 0.0,
 ) -> Array:
     """Ancestral sampling from ``noise`` over all (respaced) steps in one ``fori_loop``.
 
@@ -241,7 +249,7 @@ def p_sample_loop(
         i = n - 1 - j
         t = jnp.full(rows, i, jnp.int32)
         out = model_fn(x, jnp.asarray(d.timestep_map)[t]).astype(jnp.float32)
-        p = p_mean_variance(d, out, x, t, clip_denoised)
+        p = p_mean_variance(d, out, x, t, clip_denoised, x0_clip)
         z = jax.random.normal(sub, x.shape, x.dtype)
         nonzero = (i != 0).astype(x.dtype)
         x = p["mean"] + nonzero * jnp.exp(0.5 * p["log_variance"]) * z * temperature
