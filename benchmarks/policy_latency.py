@@ -238,7 +238,8 @@ def main(argv=None) -> int:
                     s = cfg.image_size
                     obs = {"pixels": rng.integers(0, 256, (b, pol.layout.n_obs_steps, s, s, 3), dtype=np.uint8)}
                     r = time_policy(pol, obs, args.reps, args.warmup)
-                    rows.append({**common, "what": "policy", "batch": b, "steps": steps, **r})
+                    policy_row = {**common, "what": "policy", "batch": b, "steps": steps, **r}
+                    rows.append(policy_row)
                     print(f"  {rows[-1]}", file=sys.stderr)
                     if not args.no_streaming:
                         r = time_streaming(pol, b, n_action_steps, args.reps, args.warmup)
@@ -247,7 +248,7 @@ def main(argv=None) -> int:
                     if args.profile and not profiled and b == 1:
                         summary = kernel_profile.profile_calls(lambda o=obs, q=pol: q.infer(o, key=0), 3, args.profile)
                         if summary:
-                            rows[-2 if not args.no_streaming else -1]["profile"] = summary
+                            policy_row["profile"] = summary
                             print(f"  profile ({variant} {dname} B=1, {steps} steps, per call):", file=sys.stderr)
                             print(kernel_profile.format_summary(summary), file=sys.stderr)
                         profiled = True

@@ -35,11 +35,15 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def dev_memory() -> float | None:
-    """Peak bytes in use on device 0 (GiB) since the process started; None where not reported."""
-    stats = jax.local_devices()[0].memory_stats() or {}
-    peak = stats.get("peak_bytes_in_use")
-    return peak / 2**30 if peak else None
+def program_memory(compiled) -> float | None:
+    """Device memory of one compiled step (GiB, per device): arguments + outputs + temporaries -
+    donated aliases, from XLA's memory analysis (per row, unlike the process-wide peak)."""
+    try:
+        m = compiled.memory_analysis()
+        total = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes
+    except Exception:  # not reported by this backend
+        return None
+    return total / 2**30
 
 
 def synthetic_batch(model_cfg, b: int, inputs: str, seed: int = 0) -> dict[str, np.ndarray]:
@@ -107,7 +111,7 @@ def bench(
             if profile:
                 _log(f"  [{config} {dtype} {inputs}] profile (per step):\n{kernel_profile.format_summary(profile)}")
     med = float(np.median(times))
-    mem = dev_memory()
+    mem = program_memory(compiled)
     peak = peak_flops()
     mflops = model_flops(s.model, batch)
     return {
@@ -124,7 +128,7 @@ def bench(
         "mfu": (mflops / med / (peak * s.mesh.size)) if (mflops and peak) else None,
         "compile_s": compile_s,
         "devices": s.mesh.size,
-        "peak_gib": mem,
+        "program_gib": mem,
         "overrides": list(overrides),
         "profile": profile,
     }
@@ -185,7 +189,7 @@ def main() -> None:
             continue
         rows.append(r)
         mfu = f"{r['mfu'] * 100:.1f}%" if r["mfu"] else "-"
-        gib = f"{r['peak_gib']:.1f}" if r["peak_gib"] else "-"
+        gib = f"{r['program_gib']:.1f}" if r["program_gib"] else "-"
         print(
             f"{c:<7}{d:<9}{dt:<10}{inp:<9}{r['batch']:>4}{r['step_ms']:>10.1f}{r['p90_ms']:>9.1f}"
             f"{r['samples_per_s']:>11.1f}{r['tflops_per_step']:>8.2f}{mfu:>7}{gib:>7}{r['compile_s']:>11.1f}  {label}",

@@ -42,6 +42,6 @@ case $stage in
   *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac
 # the newest profiler trace (if any was taken with --profile), small enough to come back
-t=$(find /tmp/prof* -name 'perfetto_trace.json.gz' -size -15M 2>/dev/null | head -1)
+t=$(find /tmp/prof* -name 'perfetto_trace.json.gz' -size -15M -printf '%T@ %p\n' 2>/dev/null | sort -n | tail -1 | cut -d' ' -f2)
 [ -n "$t" ] && cp "$t" "$OUT/trace_${stage}.json.gz"
 true
