@@ -1,0 +1,116 @@
+"""How a trained UVA checkpoint's diffusion heads use their condition Z (docs/RESULTS.md, "A 4x
+longer CPU run"):
+
+    python benchmarks/head_diagnostics.py --checkpoint RUN/uva/checkpoints --data RUN/data [--windows 64]
+
+Prints, on held-out (video) and training (actions) windows:
+1. the video head's eps / x0 relative errors per diffusion step t (all future tokens masked);
+2. video x0 errors with each window's own Z and with another window's Z;
+3. the action head's x0 RMS error with own / other Z, and the policy loss with the true history
+   and with another window's;
+4. how much the history tokens, Z and the action aggregator's output vary across windows
+   (std over windows / mean magnitude), at random init and trained;
+5. the gradient norms of the policy loss per parameter group.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from uva_jax.evaluation.heldout import heldout_windows, load_checkpoint  # noqa: E402
+from uva_jax.models import diffusion as gd  # noqa: E402
+
+
+def rel(a, b) -> float:
+    return float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
+
+
+def spread(x) -> float:
+    return float(x.std(0).mean() / (jnp.abs(x).mean() + 1e-9))
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--windows", type=int, default=64)
+    args = p.parse_args()
+    ld = load_checkpoint(args.checkpoint)
+    m, params, cfg = ld.model, ld.params, ld.model.config
+    net = m._net(params)
+    d = gd.make_diffusion(cfg.video_head.train_steps, "", cfg.video_head.noise_schedule)
+    n = args.windows
+    full_mask = jnp.ones((n, cfg.tokens_per_frame), bool)
+    other = jnp.roll(jnp.arange(n), 7)
+
+    def batch_of(split: str) -> dict:
+        w, _ = heldout_windows(args.data, split, ld.spec, n, 0)
+        acts = ld.action_normalizer.normalize(w["actions"]) if ld.action_normalizer else w["actions"]
+        return {
+            "history_frames": jnp.asarray(w["history_frames"]),
+            "future_frames": jnp.asarray(w["future_frames"]),
+            "actions": jnp.asarray(acts, jnp.float32),
+        }
+
+    cfg_split = "val"
+    val = batch_of(cfg_split)
+    z = m.features(params, val, jax.random.key(0), mode="video", mask=full_mask)
+    x0 = m._tokens(params, val, "future", jax.random.key(1))
+    x0, zz = x0.reshape(-1, x0.shape[-1]), z.reshape(-1, z.shape[-1])
+    zo = z[other].reshape(-1, z.shape[-1])
+    print(f"video head, {n} {cfg_split} windows (future token std {float(x0.std()):.3f})")
+    print(f"{'t':>5} {'eps err':>8} {'x0 err':>9} {'x0 err, other Z':>16}")
+    for t in (999, 990, 950, 800, 500, 200, 50, 5):
+        eps = jax.random.normal(jax.random.key(t), x0.shape)
+        tt = jnp.full((x0.shape[0],), t)
+        xt = gd.q_sample(d, x0, tt, eps)
+        out = net.video_head(xt, tt, zz)[:, : x0.shape[1]]
+        out_o = net.video_head(xt, tt, zo)[:, : x0.shape[1]]
+        e_own = rel(gd.predict_xstart_from_eps(d, xt, tt, out), x0)
+        e_oth = rel(gd.predict_xstart_from_eps(d, xt, tt, out_o), x0)
+        print(f"{t:>5} {rel(out, eps):>8.3f} {e_own:>9.3f} {e_oth:>16.3f}")
+
+    tr = batch_of("train")
+    z = m.features(params, tr, jax.random.key(0), mode="policy", mask=full_mask)
+    a0 = tr["actions"].reshape(-1, cfg.act_dim)
+    print(f"action head, {n} train windows (normalised action std {float(a0.std()):.3f})")
+    for name, zc in (("own Z", z), ("other Z", z[other])):
+        cond = net.action_head.agg(zc).reshape(a0.shape[0], -1)
+        errs = []
+        for t in (900, 500, 100):
+            eps = jax.random.normal(jax.random.key(t), a0.shape)
+            tt = jnp.full((a0.shape[0],), t)
+            xt = gd.q_sample(d, a0, tt, eps)
+            x0p = gd.predict_xstart_from_eps(d, xt, tt, net.action_head.net(xt, tt, cond)[:, : cfg.act_dim])
+            errs.append(f"t={t} {float(jnp.sqrt(jnp.mean((x0p - a0) ** 2))):.3f}")
+        print(f"  x0 RMS error, {name}: " + ", ".join(errs))
+
+    def loss(p_, b_):
+        return m.compute_loss(p_, b_, jax.random.key(0), mode="policy", train=False)[0]
+
+    shuffled = dict(tr, history_frames=tr["history_frames"][other])
+    l_true, l_other = float(loss(params, tr)), float(loss(params, shuffled))
+    print(f"  policy loss: true history {l_true:.5f}, another window's {l_other:.5f}")
+    g = jax.grad(loss)(params, tr)
+    norms = {k: float(jnp.sqrt(sum(jnp.sum(x**2) for x in jax.tree.leaves(v)))) for k, v in g.items() if k != "vae"}
+    print("  policy-loss gradient norms: " + ", ".join(f"{k} {v:.3g}" for k, v in norms.items()))
+
+    init = m.init(jax.random.key(0))
+    init["vae"] = params["vae"]
+    print("variation across windows (std over windows / mean magnitude)")
+    for name, p_ in (("init", init), ("trained", params)):
+        zt = m.features(p_, tr, jax.random.key(0), mode="policy", mask=full_mask)
+        hist = m._tokens(p_, tr, "history", jax.random.key(1))
+        agg = m._net(p_).action_head.agg(zt)
+        print(f"  {name:>7}: history tokens {spread(hist):.3f}, Z {spread(zt):.3f}, aggregator {spread(agg):.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
