@@ -2,7 +2,11 @@
 to gym-pusht 0.1.8's single-env CPU figure measured in the same run.
 
     python benchmarks/env_throughput.py [--sizes 1,256,4096,16384] [--steps 30] [--no-pixels]
-      [--gym-steps 300]
+      [--gym-steps 300] [--devices 1,8]
+
+``--devices`` splits the envs over that many local devices (a 1-D ``env`` mesh; the sharded MJX
+evaluation of the runner does the same): one row per (devices, envs), with the scaling efficiency
+against one device at the same envs per device.
 
 One figure = a jitted ``lax.scan`` of ``--steps`` vmapped env steps with random actions near the
 block (contact-rich), timed after compilation; gym-pusht runs ``--gym-steps`` steps in a loop.
@@ -19,28 +23,39 @@ import numpy as np
 from uva_jax.envs.pusht import PushTConfig, PushTEnv
 
 
-def mjx_rate(n: int, steps: int, pixels: bool) -> tuple[float, float]:
+def mjx_rate(n: int, steps: int, pixels: bool, devices: int = 1) -> tuple[float, float]:
     env = PushTEnv(PushTConfig(pixels=pixels))
+    devs = jax.local_devices()[:devices]
+    if len(devs) < devices:
+        raise SystemExit(f"--devices {devices}: only {len(devs)} local devices")
+    if n % devices:
+        raise SystemExit(f"{n} envs do not split over {devices} devices")
+    mesh = jax.make_mesh((devices,), ("env",), axis_types=(jax.sharding.AxisType.Auto,), devices=devs)
+    split = jax.sharding.NamedSharding(mesh, jax.P(None, "env"))  # (steps + 1, envs): envs over devices
 
-    def run(key):
-        st = jax.vmap(env.reset)(jax.random.split(key, n))
+    def keys_for(key):
+        return jax.device_put(jax.random.split(key, n * (steps + 1)).reshape(steps + 1, n), split)
+
+    def run(keys):
+        st = jax.vmap(env.reset)(keys[0])
 
         def body(st, k):
             near = st.obs["state"][:, 2:4]
-            a = near + jax.random.uniform(k, (n, 2), minval=-80, maxval=80)
+            a = near + jax.vmap(lambda kk: jax.random.uniform(kk, (2,), minval=-80, maxval=80))(k)
             st = jax.vmap(env.step)(st, a)
             return st, st.obs["pixels"][:, 0, 0, 0] if pixels else st.reward
 
-        return jax.lax.scan(body, st, jax.random.split(key, steps))[1]
+        return jax.lax.scan(body, st, keys[1:])[1]
 
-    f = jax.jit(run)
+    f = jax.jit(run, in_shardings=split, out_shardings=split)
     t0 = time.perf_counter()
-    jax.block_until_ready(f(jax.random.key(0)))
+    jax.block_until_ready(f(keys_for(jax.random.key(0))))
     compile_s = time.perf_counter() - t0
     best = float("inf")
     for r in range(3):
+        keys = jax.block_until_ready(keys_for(jax.random.key(r + 1)))
         t0 = time.perf_counter()
-        jax.block_until_ready(f(jax.random.key(r + 1)))
+        jax.block_until_ready(f(keys))
         best = min(best, time.perf_counter() - t0)
     return n * steps / best, compile_s
 
@@ -89,22 +104,33 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--gym-steps", type=int, default=300)
     p.add_argument("--no-pixels", action="store_true")
+    p.add_argument("--devices", default="1", help="comma list of device counts to split the envs over")
     args = p.parse_args()
     dev = jax.devices()[0]
-    print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} | jax {jax.__version__}")
+    print(
+        f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.local_device_count()} | jax {jax.__version__}"
+    )
     gym = None
     if args.gym_steps:
         try:
             gym = gym_rate(args.gym_steps)
         except ImportError:
             print("gym-pusht not installed: skipping its baseline")
-    print(f"{'envs':>7} {'env-steps/s':>14} {'x gym-pusht':>12} {'compile s':>10}")
+    print(f"{'devices':>7} {'envs':>7} {'env-steps/s':>14} {'x gym-pusht':>12} {'efficiency':>10} {'compile s':>10}")
     if gym:
-        print(f"{'gym':>7} {gym:>14,.0f} {1.0:>12.1f} {'-':>10}")
-    for n in [int(s) for s in args.sizes.split(",")]:
-        rate, comp = mjx_rate(n, args.steps, not args.no_pixels)
-        ratio = f"{rate / gym:.1f}" if gym else "-"
-        print(f"{n:>7} {rate:>14,.0f} {ratio:>12} {comp:>10.1f}")
+        print(f"{'-':>7} {'gym':>7} {gym:>14,.0f} {1.0:>12.1f} {'-':>10} {'-':>10}")
+    one: dict[int, float] = {}  # envs per device -> 1-device rate
+    for d in [int(s) for s in args.devices.split(",")]:
+        for n in [int(s) for s in args.sizes.split(",")]:
+            if n % d:
+                continue
+            rate, comp = mjx_rate(n, args.steps, not args.no_pixels, d)
+            if d == 1:
+                one[n] = rate
+            ratio = f"{rate / gym:.1f}" if gym else "-"
+            base = one.get(n // d)
+            eff = f"{rate / (d * base):.2f}" if base else "-"
+            print(f"{d:>7} {n:>7} {rate:>14,.0f} {ratio:>12} {eff:>10} {comp:>10.1f}")
 
 
 if __name__ == "__main__":

@@ -1,5 +1,7 @@
 """Windows with the official sampler semantics, normalisation, augmentation and the grain loader."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -106,7 +108,7 @@ def test_loader_determinism_resume_sharding_and_mixing():
     for x, y in zip(rest, seq(it2, 3), strict=True):
         np.testing.assert_array_equal(x["window_start"], y["window_start"])
         np.testing.assert_array_equal(x["future_frames"], y["future_frames"])
-    # two hosts see disjoint halves of the global order
+    # two hosts see disjoint halves of the global order, in equal numbers
     one = LoaderConfig(batch_size=1, seed=3, augment=None, num_epochs=1)
     full = [int(x["window_start"][0]) * 10 + int(x["episode_index"][0]) for x in make_loader(src, one)]
     halves = [
@@ -118,7 +120,10 @@ def test_loader_determinism_resume_sharding_and_mixing():
         ]
         for i in range(2)
     ]
-    assert sorted(halves[0] + halves[1]) == sorted(full) and not set(halves[0]) & set(halves[1])
+    # equal counts (a host with one more batch would run a step alone); only the <2 left over are dropped
+    assert len(halves[0]) == len(halves[1]) and 0 <= len(full) - 2 * len(halves[0]) < 2
+    assert sorted(halves[0] + halves[1]) == sorted(full[: 2 * len(halves[0])])
+    assert not set(halves[0]) & set(halves[1])
     # mixing with action-free video: flags per example
     video = WindowSource([episode(40, act=False)], spec, {}, act_dim=2)
     mixed = seq(
@@ -185,3 +190,26 @@ def test_window_source_is_thread_safe_and_picklable():
         sys.setswitchinterval(old)
     for a, b in zip(serial, got, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_host_shards_together_are_the_single_process_batches():
+    """Hosts' local batches side by side (process order) equal one process's global batch,
+    augmentation included, so training does not depend on the number of processes."""
+    spec = WindowSpec()
+    src = _source([episode(40, seed=i) for i in range(3)], spec)
+    cfg = LoaderConfig(batch_size=6, seed=5, augment=AugmentConfig())
+    one = iter(make_loader(src, cfg))
+    for count in (2, 3):
+        hosts = [
+            iter(make_loader(src, dataclasses.replace(cfg, batch_size=6 // count, shard_index=i, shard_count=count)))
+            for i in range(count)
+        ]
+        one = iter(make_loader(src, cfg))
+        for _ in range(4):
+            ref, parts = next(one), [next(h) for h in hosts]
+            for k in ref:
+                np.testing.assert_array_equal(np.concatenate([p[k] for p in parts]), ref[k], err_msg=f"{count} {k}")
+        state = hosts[0].get_state()
+        assert state == hosts[-1].get_state() == one.get_state()  # positions count global batches
+    with pytest.raises(ValueError, match="shard_index 2"):
+        make_loader(src, dataclasses.replace(cfg, shard_index=2, shard_count=2))

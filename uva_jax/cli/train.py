@@ -3,7 +3,9 @@
 Trains (or resumes from the latest checkpoint in DIR) on a ``("data", "fsdp")`` mesh of all
 devices (``--config.train.mesh.fsdp=N`` for FSDP). Multi-host: pass ``--distributed`` (calls
 ``jax.distributed.initialize()``, which reads the cluster from SLURM / TPU / env variables); every
-host runs the same command and reads its own shard of the data.
+host runs the same command and reads its own shard of the data. Without a cluster manager, name it:
+``--coordinator HOST:PORT --num-processes N --process-id I`` (``launch/multiprocess.py`` starts N
+such processes on one machine, one per GPU, or on CPU devices with gloo collectives).
 """
 
 from __future__ import annotations
@@ -20,9 +22,18 @@ def parse(argv: Sequence[str] | None):
     p.add_argument("--config", required=True, help="configs/FILE.py[:ARG]")
     p.add_argument("--workdir", required=True)
     p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first")
+    p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (implies --distributed)")
+    p.add_argument("--num-processes", type=int, default=None, help="with --coordinator: how many processes")
+    p.add_argument("--process-id", type=int, default=None, help="with --coordinator: this process's index")
     p.add_argument("--stop-at", type=int, default=None, help="stop at this step (checkpointed) before num_steps")
     p.add_argument("--no-eval", action="store_true", help="no MJX rollout evaluation during training")
     args, rest = p.parse_known_args(argv)
+    if args.coordinator is not None:
+        if args.num_processes is None or args.process_id is None:
+            p.error("--coordinator needs --num-processes and --process-id")
+        if not 0 <= args.process_id < args.num_processes:
+            p.error(f"--process-id {args.process_id} is not in [0, {args.num_processes})")
+        args.distributed = True
     overrides = []
     for r in rest:
         if not r.startswith("--config."):
@@ -37,7 +48,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     import jax
 
     if args.distributed:
-        jax.distributed.initialize()
+        from uva_jax.training.distributed import initialize
+
+        initialize(args.coordinator, args.num_processes, args.process_id)
 
     from uva_jax.configs_io import load_config, model_config
     from uva_jax.models.registry import build_model

@@ -1,8 +1,8 @@
 """grain input pipeline: episodes -> windows -> normalised, augmented batches.
 
 Deterministic given the seed (shuffle and per-window augmentation draw from grain's seeded
-streams), sharded per host (``shard_index::shard_count`` over the shuffled window order, so the
-hosts together see the global order), and checkpointable: ``iterator.get_state()`` /
+streams), sharded per host (in blocks of the local batch over the shuffled window order, so the
+hosts' batches together are the global batch one process would draw), and checkpointable: ``iterator.get_state()`` /
 ``set_state()`` resume mid-epoch with the identical rest of the sequence. Several sources can be
 mixed with weights (e.g. PushT demos + action-free video); every window carries ``has_actions``
 so the trainer never applies an action loss where there are no actions.
@@ -114,6 +114,36 @@ def _augment(cfg: AugmentConfig):
     return fn
 
 
+class HostBlocks(grain.MapDataset):
+    """Host ``index`` of ``count``'s part of the global window order, in blocks of its local batch:
+    local element ``k`` is global element ``(k // local) * local * count + index * local + k % local``.
+    Batched by ``local``, the hosts' batches side by side (process order) are exactly the global
+    batch a single process would draw with ``local * count``, so results (and checkpointed
+    iterator positions, counted in batches) do not depend on the number of processes."""
+
+    def __init__(self, parent: grain.MapDataset, index: int, count: int, local: int):
+        super().__init__(parent)
+        if not 0 <= index < count:
+            raise ValueError(f"shard_index {index} is not in [0, {count})")
+        self._index, self._count, self._local = int(index), int(count), int(local)
+        self._blocks = len(parent) // (self._local * self._count)
+
+    def __len__(self) -> int:
+        return self._blocks * self._local
+
+    def _global(self, k: int) -> int:
+        b, j = divmod(int(k), self._local)
+        return (b * self._count + self._index) * self._local + j
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return self.slice(index)
+        return self._parent[self._global(index)]
+
+    def __str__(self) -> str:
+        return f"HostBlocks(index={self._index}, count={self._count}, local={self._local})"
+
+
 def window_dataset(source: WindowSource, cfg: LoaderConfig) -> grain.MapDataset:
     ds = grain.MapDataset.source(source)
     if cfg.shuffle:
@@ -130,11 +160,11 @@ def make_loader(
     parts = [window_dataset(s, dataclasses.replace(cfg, seed=cfg.seed + 7919 * k)) for k, s in enumerate(sources)]
     ds = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
     ds = ds.repeat(cfg.num_epochs)
-    if cfg.shard_count > 1:
-        ds = ds[cfg.shard_index :: cfg.shard_count]
-    if cfg.augment is not None:
+    if cfg.augment is not None:  # before the host split: a window's augmentation depends on its global index
         ds = ds.seed(cfg.seed + 1).random_map(_augment(cfg.augment))
     else:
         ds = ds.map(lambda w: _select_variant(w, 0) if "history_moments" in w else w)
+    if cfg.shard_count > 1:
+        ds = HostBlocks(ds, cfg.shard_index, cfg.shard_count, cfg.batch_size)
     ds = ds.batch(cfg.batch_size, drop_remainder=cfg.drop_remainder)
     return ds.to_iter_dataset()

@@ -484,9 +484,13 @@ class CheckpointManager:
         if params is not None:
             args[PARAMS] = ocp.args.StandardRestore(_abstract_target(params))
         iter_json = False
+        iter_shared = None
         if data_iter is not None:
-            if (d / DATA_ITER).is_dir() and HAS_GRAIN_HANDLER:
+            own = d / DATA_ITER / f"process_{jax.process_index()}-of-{jax.process_count()}.json"
+            if (d / DATA_ITER).is_dir() and HAS_GRAIN_HANDLER and own.is_file():
                 args[DATA_ITER] = _GRAIN_RESTORE(item=data_iter)
+            elif (d / DATA_ITER).is_dir() and list((d / DATA_ITER).glob("process_*-of-*.json")):
+                iter_shared = _shared_iter_state(d / DATA_ITER)  # saved by another number of processes
             elif (d / DATA_ITER_JSON).is_dir():
                 args[DATA_ITER_JSON] = ocp.args.JsonRestore()
                 iter_json = True
@@ -497,6 +501,8 @@ class CheckpointManager:
         out = self._mngr.restore(step, args=ocp.args.Composite(**args))
         if iter_json:
             _set_iter_state_json(data_iter, out[DATA_ITER_JSON])
+        if iter_shared is not None:
+            data_iter.set_state(iter_shared)
         return Restored(
             step=step,
             state=_from_storable(state, out[STATE]),
@@ -522,6 +528,32 @@ class CheckpointManager:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _shared_iter_state(it_dir: epath.Path) -> Any:
+    """The iterator position of a checkpoint written by another number of processes.
+
+    The loader counts its position in batches and gives every process the same number of them
+    (``data.loader.HostBlocks``), so all processes' saved states are equal and any process count
+    can continue from it. Anything else cannot be carried over: say so."""
+    files = sorted(it_dir.glob("process_*-of-*.json"))
+    states = {f.name: json.loads(f.read_text()) for f in files}
+    first = next(iter(states.values()))
+    differ = [n for n, v in states.items() if v != first]
+    if differ:
+        raise CheckpointError(
+            f"{it_dir}: the data iterator was saved by {len(files)} processes in different states "
+            f"({', '.join(f'{n}: {states[n]}' for n in sorted(states)[:4])}); it cannot be restored into "
+            f"{jax.process_count()} process(es)"
+        )
+    log.warning(
+        "%s: data iterator saved by %d process(es), restored into %d at the shared position %s",
+        it_dir,
+        len(files),
+        jax.process_count(),
+        first,
+    )
+    return first
 
 
 def _iter_state_json(it: Any) -> dict:
