@@ -19,7 +19,6 @@ STEPS = 4
 FLAGS = [
     "--config",
     "configs/uva_pusht.py:tiny",
-    "--no-eval",
     "--config.data.augment.crop=30",
     "--config.model.modes=('policy_planner',)",
     f"--config.train.num_steps={STEPS}",
@@ -48,14 +47,16 @@ def _env() -> dict[str, str]:
 def _single(dataset, wd, stop_at: int) -> None:
     env = _env()
     env["XLA_FLAGS"] += " --xla_force_host_platform_device_count=4"
-    cmd = [sys.executable, "-m", "uva_jax.cli.train", *FLAGS, f"--config.data.path={dataset}", "--workdir", str(wd)]
+    cmd = [sys.executable, "-m", "uva_jax.cli.train", *FLAGS, "--no-eval", f"--config.data.path={dataset}"]
+    cmd += ["--workdir", str(wd)]
     r = subprocess.run([*cmd, "--stop-at", str(stop_at)], cwd=ROOT, env=env, capture_output=True, timeout=600)
     assert r.returncode == 0, r.stderr.decode()[-3000:]
 
 
-def _multi(dataset, wd, stop_at: int) -> str:
+def _multi(dataset, wd, stop_at: int, extra: tuple[str, ...] = ("--no-eval",)) -> str:
     cmd = [sys.executable, "launch/multiprocess.py", "-n", "2", "--cpu-devices", "2", "--timeout", "500"]
-    cmd += ["--", "uva-train", *FLAGS, f"--config.data.path={dataset}", "--workdir", str(wd), "--stop-at", str(stop_at)]
+    cmd += ["--", "uva-train", *FLAGS, *extra, f"--config.data.path={dataset}", "--workdir", str(wd)]
+    cmd += ["--stop-at", str(stop_at)]
     r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, timeout=600)
     assert r.returncode == 0, (r.stdout.decode()[-2000:], r.stderr.decode()[-4000:])
     return r.stdout.decode() + r.stderr.decode()
@@ -77,7 +78,9 @@ def test_two_processes_train_like_one_and_checkpoints_cross_process_counts(tiny_
     files = sorted(p.name for p in (mp / "checkpoints" / "2" / "data_iter").iterdir() if p.suffix == ".json")
     assert files == ["process_0-of-2.json", "process_1-of-2.json"], files  # one iterator state per host
     _single(tiny_dataset, mp, 3)  # 1 process resumes the 2-process checkpoint
-    _multi(tiny_dataset, mp, STEPS)  # and 2 processes resume the 1-process one
+    # and 2 processes resume the 1-process one, with an MJX rollout evaluation at the end (process 0)
+    evals = (f"--config.train.eval_every={STEPS}", "--config.train.eval_episodes=2", "--config.train.eval_max_steps=4")
+    _multi(tiny_dataset, mp, STEPS, evals)
     for step in (2, 3, STEPS):
         for item in ("state", "params"):
             a, b = _step(ref, step, item), _step(mp, step, item)
@@ -95,6 +98,8 @@ def test_two_processes_train_like_one_and_checkpoints_cross_process_counts(tiny_
         recs = [json.loads(line) for line in (wd / "metrics.jsonl").read_text().splitlines()]
         losses[name] = {r["step"]: r["loss"] for r in recs if r["split"] == "train"}  # process 0 writes
     assert sorted(losses["mp"]) == list(range(1, STEPS + 1))
+    ev = [r for r in map(json.loads, (mp / "metrics.jsonl").read_text().splitlines()) if r["split"] == "eval"]
+    assert [r["step"] for r in ev] == [STEPS] and 0.0 <= ev[0]["mean_score"] <= 1.0
     for s in losses["ref"]:
         assert abs(losses["mp"][s] - losses["ref"][s]) <= 1e-5 * abs(losses["ref"][s]), (s, losses)
 

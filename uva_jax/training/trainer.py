@@ -375,8 +375,7 @@ def _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at) -> dict[s
                 _write_samples(setup, state.full_params(), val[0], step, wd / "samples", jax.random.key(step))
             ee = int(t.get("eval_every", 0))
             if evaluators and ee and step % ee == 0:
-                for ev in evaluators:
-                    writer.write(step, dict(ev(step, state.full_params(), data.normalizers)), prefix="eval")
+                _evaluate(evaluators, step, state, data.normalizers, writer)
             out_of_time = limit > 0 and time.perf_counter() - t_loop > limit
             if ckpt.should_save(step) or step == total or pre.flag or out_of_time:
                 if pending is not None:
@@ -394,6 +393,25 @@ def _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at) -> dict[s
     ckpt.wait()
     writer.close()
     return {"step": step, "metrics": last, "workdir": str(wd)}
+
+
+def _evaluate(evaluators: Sequence[Evaluator], step: int, state: TrainState, normalizers, writer) -> None:
+    """Rollout evaluators on one device of process 0, outside the training mesh.
+
+    The (sharded) EMA params are gathered from every process (all take part), then placed on
+    process 0's first local device; the evaluators' envs and policy run there, on that host's
+    local devices, while the other processes wait at the next step's collectives."""
+    params = state.full_params()
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        params = multihost_utils.process_allgather(params, tiled=True)
+    if jax.process_index() != 0:
+        return
+    with jax.set_mesh(None):
+        params = jax.device_put(params, jax.local_devices()[0])
+        for ev in evaluators:
+            writer.write(step, dict(ev(step, params, normalizers)), prefix="eval")
 
 
 def _validate(setup: Setup, state: TrainState, val: list[dict[str, np.ndarray]]) -> dict[str, float]:
