@@ -200,6 +200,14 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     p.add_argument("--profile", default=None, help="write a jax.profiler trace of a few policy calls here")
     p.add_argument("--breakdown", action="store_true", help="time the parts of a B=1 policy call separately")
+    p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        help="extra row set per config: comma-separated k=v overrides on top of --set (repeatable; '' = none),"
+        " e.g. model.action_head.sample_unroll=0",
+    )
     args = p.parse_args(argv)
 
     if args.compilation_cache:
@@ -217,21 +225,29 @@ def main(argv=None) -> int:
             )
 
     profiled = False
-    for variant in csv(args.configs):
-        exp = load_config(f"{args.config_file}:{variant}")
+    overrides = [[kv for kv in v.split(",") if kv] for v in (args.variant or [""])]
+    runs = [(c, o) for c in csv(args.configs) for o in overrides]
+    params, params_shapes = None, None
+    for variant, extra in runs:
+        sets = [*args.set, *extra]
+        exp = load_config(f"{args.config_file}:{variant}", sets)
         window = window_from_config(exp)
         n_action_steps = window.get("n_action_steps", 8)
         base = UVA(model_config(exp))
-        t0 = time.perf_counter()
-        params = host_init(base)
-        print(f"[{variant}] params initialised in {time.perf_counter() - t0:.1f}s", file=sys.stderr)
+        shapes = jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), jax.eval_shape(base.init, jax.random.key(0)))
+        if params is None or shapes != params_shapes:  # variants that keep the params' shapes reuse them
+            t0 = time.perf_counter()
+            params, params_shapes = None, None
+            params = host_init(base)
+            params_shapes = shapes
+            print(f"[{variant}] params initialised in {time.perf_counter() - t0:.1f}s", file=sys.stderr)
         cfg = base.config
         norm = {"action": MinMaxNormalizer.from_min_max(np.zeros(cfg.act_dim), np.full(cfg.act_dim, 512.0))}
         for dname in csv(args.dtypes):
             dtype = DTYPES.get(dname, dname)
             # one model object per dtype: the streaming encoder program is shared across step counts
             model = UVA(dataclasses.replace(cfg, compute_dtype=dtype, vae_dtype=dtype))
-            common = dict(config=variant, dtype=dname)
+            common = dict(config=variant, dtype=dname, overrides=",".join(sets) or "-")
             for steps in csv(args.steps, int):
                 pol = Policy(model, params, norm, **window, num_steps=steps)
                 for b in csv(args.batches, int):
@@ -279,12 +295,12 @@ def main(argv=None) -> int:
 
     print(f"device: {device} | jax {jax.__version__} | reps {args.reps} | random weights")
     head = f"{'config':<7}{'dtype':<6}{'what':<19}{'B':>4}{'steps':>7}{'iters':>6}"
-    print(head + f"{'median ms':>11}{'p90 ms':>9}{'min ms':>9}{'compile s':>11}{'new fr':>7}")
+    print(head + f"{'median ms':>11}{'p90 ms':>9}{'min ms':>9}{'compile s':>11}{'new fr':>7}  overrides")
     for r in rows:
         print(
             f"{r['config']:<7}{r['dtype']:<6}{r['what']:<19}{r['batch']:>4}{r['steps']!s:>7}{r.get('iters', ''):>6}"
             f"{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['min_ms']:>9.2f}{r.get('compile_s', 0.0):>11.1f}"
-            f"{r.get('encoded_frames', ''):>7}"
+            f"{r.get('encoded_frames', ''):>7}  {r.get('overrides', '-')}"
         )
     dump()
     return 0

@@ -151,3 +151,19 @@ def test_x0_clip_bounds_sampling_from_an_imperfect_eps():
     assert float(jnp.abs(p["pred_xstart"]).max()) <= 5.0 and float(jnp.std(p["mean"])) < 1.0
     clipped = gd.p_sample_loop(d, fn, noise, jax.random.key(1), temperature=0.0, x0_clip=5.0)
     assert float(jnp.abs(clipped).max()) <= 5.0 + 1e-3
+
+
+def test_sampling_loop_unroll_does_not_change_the_sample():
+    """``unroll`` (1, a divisor, a non-divisor, 0 = full) changes only how the loop is compiled."""
+    import jax
+    import jax.numpy as jnp
+
+    from uva_jax.models import diffusion as gd
+
+    d = gd.make_diffusion(1000, "10", "cosine")
+    fn = lambda x, t: jnp.concatenate([0.5 * x + 1e-3 * t[:, None], jnp.zeros_like(x)], -1)  # noqa: E731
+    noise = jax.random.normal(jax.random.key(0), (8, 3))
+    run = jax.jit(lambda u: gd.p_sample_loop(d, fn, noise, jax.random.key(1), unroll=u), static_argnums=0)
+    ref = np.asarray(run(1))
+    for u in (2, 3, 0):
+        np.testing.assert_allclose(np.asarray(run(u)), ref, rtol=1e-5, atol=1e-5)  # XLA may fuse differently

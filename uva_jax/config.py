@@ -110,6 +110,10 @@ class DiffusionHeadConfig:
     # sampling step into noise of std ~50. The short-run configs (small, tiny) set 5.
     x0_clip: float = 0.0
     batch_mul: int = 1  # MAR's diffusion_batch_mul (ignored by the official UVA code; honoured here)
+    # Unroll factor of the sampling loop (lax.fori_loop ``unroll``; 0 = fully unrolled). Samples are
+    # identical for any value; unrolling trades compile time for fewer loop iterations on device
+    # (on GPUs each while-loop iteration costs a predicate round trip and kernel launches).
+    sample_unroll: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,6 +247,8 @@ class UVAConfig:
         for name, h in (("video_head", self.video_head), ("action_head", self.action_head)):
             if h.x0_clip < 0:
                 err(f"{name}.x0_clip", f"must be >= 0 (0 = off), got {h.x0_clip}")
+            if h.sample_unroll < 0:
+                err(f"{name}.sample_unroll", f"must be >= 0 (0 = fully unrolled), got {h.sample_unroll}")
         if self.trunk.dropout_rng not in ("threefry", "rbg"):
             err("trunk.dropout_rng", f"unsupported {self.trunk.dropout_rng!r} (threefry | rbg)")
         if self.compute_dtype not in ("float32", "bfloat16", "float16"):

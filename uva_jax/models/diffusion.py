@@ -235,10 +235,12 @@ def p_sample_loop(
     temperature: float | Array = 1.0,
     clip_denoised: bool = False,
     x0_clip: float = 0.0,
+    unroll: int = 1,
 ) -> Array:
     """Ancestral sampling from ``noise`` over all (respaced) steps in one ``fori_loop``.
 
     The initial noise is not scaled; the per-step noise is multiplied by ``temperature`` (official).
+    ``unroll``: the loop's unroll factor (0 = all steps unrolled); the result does not depend on it.
     """
     n = d.num_steps
     rows = noise.shape[:-1]
@@ -255,7 +257,8 @@ def p_sample_loop(
         x = p["mean"] + nonzero * jnp.exp(0.5 * p["log_variance"]) * z * temperature
         return x, k
 
-    x, _ = jax.lax.fori_loop(0, n, body, (noise.astype(jnp.float32), key))
+    u = n if unroll == 0 else max(1, min(int(unroll), n))
+    x, _ = jax.lax.fori_loop(0, n, body, (noise.astype(jnp.float32), key), unroll=u)
     return x
 
 

@@ -442,7 +442,9 @@ class UVA:
         k0, k1 = jax.random.split(key)
         noise = jax.random.normal(k0, (z.shape[0], c), jnp.float32)
         temp = hc.temperature if temperature is None else temperature
-        return gd.p_sample_loop(d, fn, noise, k1, temperature=temp, clip_denoised=clip, x0_clip=hc.x0_clip)
+        return gd.p_sample_loop(
+            d, fn, noise, k1, temperature=temp, clip_denoised=clip, x0_clip=hc.x0_clip, unroll=hc.sample_unroll
+        )
 
     def _history_tokens(self, params: Params, obs: Mapping[str, Array], key: Array) -> Array:
         return self._tokens(params, obs, "history", key)
