@@ -142,3 +142,8 @@ def augment_clip(frames: np.ndarray, rng: np.random.Generator, cfg: AugmentConfi
                 x = _hue_shift(np.clip(x, 0, 1), float(rng.uniform(-hue, hue)))
             x = np.clip(x, 0.0, 1.0)
     return np.clip(np.round(x * 255.0), 0, 255).astype(np.uint8)
+
+
+def as_normalizer(n: Any) -> MinMaxNormalizer:
+    """A MinMaxNormalizer, or its ``to_dict()`` form (checkpoint meta / normalizers.json)."""
+    return n if isinstance(n, MinMaxNormalizer) else MinMaxNormalizer.from_dict(n)

@@ -122,3 +122,23 @@ def extract_window(episode: Mapping[str, Any], start: int, spec: WindowSpec) -> 
     if episode.get("agent_pos") is not None:
         out["agent_pos"] = episode["agent_pos"][fi[: spec.n_history]]
     return out
+
+
+def history_indices(n_obs_steps: int, n_history: int, frame_stride: int, frame_offset: int) -> np.ndarray:
+    idx = frame_offset + frame_stride * np.arange(n_history)
+    if idx[-1] >= n_obs_steps:
+        raise ValueError(
+            f"history frames {idx.tolist()} do not fit in n_obs_steps={n_obs_steps} "
+            f"(frame_offset {frame_offset}, frame_stride {frame_stride})"
+        )
+    return idx
+
+
+def window_from_config(experiment_cfg: Mapping[str, Any]) -> dict[str, int]:
+    """``n_obs_steps`` / ``frame_stride`` / ``frame_offset`` / ``n_action_steps`` from an experiment
+    config (JSON dict or ConfigDict) with a ``data`` section; {} when it has none."""
+    data = experiment_cfg.get("data", None) if experiment_cfg else None
+    if not data:
+        return {}
+    keys = ("n_obs_steps", "frame_stride", "frame_offset", "n_action_steps")
+    return {k: int(data[k]) for k in keys if k in data}

@@ -48,7 +48,7 @@ def read_model(path: str | os.PathLike) -> tuple[dict[str, Any], Any, Any]:
 def load_checkpoint(path: str | os.PathLike) -> Loaded:
     """Model, EMA params, action normaliser and :class:`WindowSpec` of a checkpoint (a
     ``checkpoints/`` dir -> newest readable step, or a step dir)."""
-    from uva_jax.serving.policy import as_normalizer
+    from uva_jax.data.transforms import as_normalizer
 
     meta, model, params = read_model(path)
     data_cfg = dict((meta.get("config") or {}).get("data") or {})

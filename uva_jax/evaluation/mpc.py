@@ -386,9 +386,9 @@ def uva_dynamics(
     for a longer one), normalised with the training action normaliser (clipped to [-1, 1]) and
     the N*K futures are generated (in batches of ``max_batch``) and decoded, resized to
     ``out_size``. Frames are float [0, 1] at ``(k + 1) * frame_stride`` steps from now."""
-    from uva_jax.evaluation.policies import history_indices
+    from uva_jax.data.transforms import as_normalizer
+    from uva_jax.data.windows import history_indices
     from uva_jax.models.preprocess import resize_bilinear
-    from uva_jax.serving.policy import as_normalizer
 
     cfg = model.config
     if not cfg.predict_video:
@@ -719,8 +719,8 @@ def format_table(result: Mapping[str, Any]) -> str:
 
 def load_uva(path: str | Path) -> tuple[Any, Any, dict[str, Any], dict[str, int]]:
     """(model, EMA params, normalizers, data window) of a training checkpoint."""
+    from uva_jax.data.windows import window_from_config
     from uva_jax.evaluation.heldout import read_model
-    from uva_jax.serving.policy import window_from_config
 
     meta, model, params = read_model(path)
     if "normalizers" not in meta:

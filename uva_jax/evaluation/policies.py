@@ -16,17 +16,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from uva_jax.data.windows import history_indices
 from uva_jax.evaluation.runner import Policy, RunnerConfig, evaluate
-
-
-def history_indices(n_obs_steps: int, n_history: int, frame_stride: int, frame_offset: int) -> np.ndarray:
-    idx = frame_offset + frame_stride * np.arange(n_history)
-    if idx[-1] >= n_obs_steps:
-        raise ValueError(
-            f"history frames {idx.tolist()} do not fit in n_obs_steps={n_obs_steps} "
-            f"(frame_offset {frame_offset}, frame_stride {frame_stride})"
-        )
-    return idx
 
 
 def uva_policy(

@@ -35,8 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from uva_jax.data.transforms import MinMaxNormalizer
-from uva_jax.evaluation.policies import history_indices
+from uva_jax.data.transforms import MinMaxNormalizer, as_normalizer
+from uva_jax.data.windows import history_indices, window_from_config
 from uva_jax.serving.exported import ObsLayout, _fmt_shape
 
 DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "uva_jax", "xla")
@@ -55,11 +55,6 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *, min_compi
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     return path
-
-
-def as_normalizer(n: Any) -> MinMaxNormalizer:
-    """A MinMaxNormalizer, or its ``to_dict()`` form (checkpoint meta / normalizers.json)."""
-    return n if isinstance(n, MinMaxNormalizer) else MinMaxNormalizer.from_dict(n)
 
 
 def obs_layout(model_cfg: Any, *, n_obs_steps: int, frame_stride: int, frame_offset: int) -> ObsLayout:
@@ -310,16 +305,6 @@ def policy_metadata(
         "compute_dtype": cfg.compute_dtype,
         "vae_dtype": cfg.vae_dtype,
     }
-
-
-def window_from_config(experiment_cfg: Mapping[str, Any]) -> dict[str, int]:
-    """``n_obs_steps`` / ``frame_stride`` / ``frame_offset`` / ``n_action_steps`` from an experiment
-    config (JSON dict or ConfigDict) with a ``data`` section; {} when it has none."""
-    data = experiment_cfg.get("data", None) if experiment_cfg else None
-    if not data:
-        return {}
-    keys = ("n_obs_steps", "frame_stride", "frame_offset", "n_action_steps")
-    return {k: int(data[k]) for k in keys if k in data}
 
 
 class StreamingPolicy:
