@@ -25,7 +25,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-MODULES = {"uva-train": "uva_jax.cli.train"}
+MODULES = {"uva-train": "uva_jax.cli.train", "uva-train-vae": "uva_jax.cli.train_vae"}
 
 
 def free_port() -> int:

@@ -146,3 +146,61 @@ def test_launcher_and_initialize_refuse_incomplete_arguments(capsys):
     assert "not in [0, 2)" in capsys.readouterr().err
     with pytest.raises(ValueError, match="together"):
         initialize("127.0.0.1:1", None, 0)
+
+
+def test_vae_trainer_on_two_processes_trains_like_one(tmp_path):
+    """``uva-train-vae`` as 2 processes x 1 CPU device equals 1 process x 2 devices (same global
+    batches, same mesh); a 1-process run resumes the 2-process checkpoint and ends equal too."""
+    import shutil
+
+    sys.path.insert(0, str(ROOT))
+    from test_vae_trainer import MICRO_VAE, _episodes
+
+    from data_pipelines.writer import write_dataset
+    from uva_jax.training import checkpoints
+
+    data = tmp_path / "ds"
+    write_dataset(_episodes(), data, metadata={"task": "synthetic"}, val_ratio=0.25)
+    flags = ["--config", "configs/vae_pusht.py:tiny", "--data", str(data)]
+    flags += [f"--config.vae.{k}={v}" for k, v in MICRO_VAE.items()]
+    flags += ["--config.uva_config=", "--config.optim.lr=2e-3", "--config.train.batch_size=8"]
+    flags += ["--config.train.steps=4", "--config.train.save_every=2", "--config.train.keep_last=4"]
+    flags += ["--config.train.eval_every=0", "--config.train.eval_frames=16", "--config.train.eval_batch=8"]
+    flags += ["--config.train.n_samples=2", "--config.train.progress=False", "--config.train.log_every=1"]
+
+    def single(wd) -> None:
+        env = _env()
+        env["XLA_FLAGS"] += " --xla_force_host_platform_device_count=2"
+        cmd = [sys.executable, "-m", "uva_jax.cli.train_vae", *flags, "--workdir", str(wd)]
+        r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, timeout=300)
+        assert r.returncode == 0, r.stderr.decode()[-3000:]
+
+    ref, mp = tmp_path / "one", tmp_path / "two"
+    single(ref)
+    cmd = [sys.executable, "launch/multiprocess.py", "-n", "2", "--cpu-devices", "1", "--timeout", "300", "--"]
+    r = subprocess.run(
+        [*cmd, "uva-train-vae", *flags, "--workdir", str(mp)], cwd=ROOT, env=_env(), capture_output=True, timeout=360
+    )
+    assert r.returncode == 0, (r.stdout.decode()[-2000:], r.stderr.decode()[-4000:])
+
+    def params(wd, step):
+        return _flat(checkpoints.restore_params(wd / "checkpoints" / str(step), item="params"))
+
+    def train_losses(wd):
+        recs = [json.loads(line) for line in (wd / "metrics.jsonl").read_text().splitlines()]
+        return {x["step"]: x["loss"] for x in recs if x["kind"] == "train"}
+
+    for step in (2, 4):
+        a, b = params(ref, step), params(mp, step)
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_allclose(b[k], a[k], rtol=2e-5, atol=2e-6, err_msg=f"step {step} {k}")
+    la, lb = train_losses(ref), train_losses(mp)
+    assert sorted(lb) == [1, 2, 3, 4] and all(abs(lb[s] - la[s]) <= 1e-5 * abs(la[s]) for s in la), (la, lb)
+    assert (mp / "samples").is_dir() and (mp / "latent_stats.json").exists()  # process 0 wrote them
+
+    shutil.rmtree(mp / "checkpoints" / "4")  # 1 process resumes the 2-process step-2 checkpoint
+    single(mp)
+    a, b = params(ref, 4), params(mp, 4)
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=2e-5, atol=2e-6, err_msg=f"resumed step 4 {k}")

@@ -16,24 +16,18 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from uva_jax.training import distributed
+
 
 def parse(argv: Sequence[str] | None):
     p = argparse.ArgumentParser(prog="uva-train", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--config", required=True, help="configs/FILE.py[:ARG]")
     p.add_argument("--workdir", required=True)
-    p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first")
-    p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (implies --distributed)")
-    p.add_argument("--num-processes", type=int, default=None, help="with --coordinator: how many processes")
-    p.add_argument("--process-id", type=int, default=None, help="with --coordinator: this process's index")
+    distributed.add_cli_args(p)
     p.add_argument("--stop-at", type=int, default=None, help="stop at this step (checkpointed) before num_steps")
     p.add_argument("--no-eval", action="store_true", help="no MJX rollout evaluation during training")
     args, rest = p.parse_known_args(argv)
-    if args.coordinator is not None:
-        if args.num_processes is None or args.process_id is None:
-            p.error("--coordinator needs --num-processes and --process-id")
-        if not 0 <= args.process_id < args.num_processes:
-            p.error(f"--process-id {args.process_id} is not in [0, {args.num_processes})")
-        args.distributed = True
+    distributed.check_cli_args(p, args)
     overrides = []
     for r in rest:
         if not r.startswith("--config."):
@@ -47,10 +41,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import jax
 
-    if args.distributed:
-        from uva_jax.training.distributed import initialize
-
-        initialize(args.coordinator, args.num_processes, args.process_id)
+    distributed.initialize_from_args(args)
 
     from uva_jax.configs_io import load_config, model_config
     from uva_jax.models.registry import build_model

@@ -3,6 +3,11 @@ train the KL autoencoder on a dataset's frames (resumes from the latest checkpoi
 
 The trained params (``WD/checkpoints``, item ``params``) have the layout of UVA ``params["vae"]``;
 load them with ``uva_jax.training.vae_trainer.load_vae_params(WD)``.
+
+Multi-host / multi-process: as ``uva-train`` (``--distributed``, or ``--coordinator HOST:PORT
+--num-processes N --process-id I``; ``launch/multiprocess.py -n N -- uva-train-vae ...``). Every
+process loads the frames and draws the same global batch (a function of seed and step), each feeds
+its devices' slice; process 0 writes metrics and samples, all write the checkpoint (orbax).
 """
 
 from __future__ import annotations
@@ -11,6 +16,8 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+
+from uva_jax.training import distributed
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,15 +31,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset directory (data_pipelines.generate / importers)")
     p.add_argument("--workdir", required=True, help="output directory: checkpoints, metrics.jsonl, samples")
     p.add_argument("--json", action="store_true", help="print the final metrics as JSON")
+    distributed.add_cli_args(p)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args, overrides = build_parser().parse_known_args(argv)
+    parser = build_parser()
+    args, overrides = parser.parse_known_args(argv)
     bad = [o for o in overrides if not o.startswith("--config.")]
     if bad:
         print(f"uva-train-vae: unknown arguments {bad}", file=sys.stderr)
         return 2
+    distributed.check_cli_args(parser, args)
+    distributed.initialize_from_args(args)
+
+    import jax
 
     from uva_jax.configs_io import load_config
     from uva_jax.data.episodes import DataError
@@ -44,7 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (DataError, FloatingPointError, ValueError, KeyError, FileNotFoundError) as e:
         print(f"uva-train-vae: error: {e}", file=sys.stderr)
         return 1
-    if args.json:
+    if args.json and jax.process_index() == 0:
         print(json.dumps(result, indent=2, default=str))
     return 0
 

@@ -7,6 +7,7 @@ before the runtime starts. Called once, before any other jax work.
 
 from __future__ import annotations
 
+import argparse
 import logging
 
 import jax
@@ -41,3 +42,30 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         jax.local_device_count(),
         jax.device_count(),
     )
+
+
+def add_cli_args(p: argparse.ArgumentParser) -> None:
+    """``--distributed`` / ``--coordinator HOST:PORT --num-processes N --process-id I`` (the flags
+    ``launch/multiprocess.py`` appends), shared by ``uva-train`` and ``uva-train-vae``."""
+    p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first")
+    p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (implies --distributed)")
+    p.add_argument("--num-processes", type=int, default=None, help="with --coordinator: how many processes")
+    p.add_argument("--process-id", type=int, default=None, help="with --coordinator: this process's index")
+
+
+def check_cli_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse an incomplete explicit cluster (``p.error``); ``--coordinator`` implies ``--distributed``."""
+    if args.coordinator is not None:
+        if args.num_processes is None or args.process_id is None:
+            p.error("--coordinator needs --num-processes and --process-id")
+        if not 0 <= args.process_id < args.num_processes:
+            p.error(f"--process-id {args.process_id} is not in [0, {args.num_processes})")
+        args.distributed = True
+    elif args.num_processes is not None or args.process_id is not None:
+        p.error("--num-processes / --process-id need --coordinator HOST:PORT")
+
+
+def initialize_from_args(args: argparse.Namespace) -> None:
+    """``initialize`` when the command line asked for a cluster (before any other jax work)."""
+    if args.distributed:
+        initialize(args.coordinator, args.num_processes, args.process_id)

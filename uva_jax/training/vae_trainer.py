@@ -385,8 +385,11 @@ class _Fns:
     def init(self, seed: int, logvar_init: float) -> dict[str, Any]:
         """The initial train state, replicated. Built eagerly on one device: XLA compiles the ~300
         separate random initialisers slowly (10+ s on CPU), op-by-op dispatch is quicker."""
-        with jax.default_device(self.mesh.devices.flat[0]):
+        local = [d for d in self.mesh.devices.flat if d.process_index == jax.process_index()]
+        with jax.default_device(local[0]):
             state = self._init(seed, jnp.float32(logvar_init))
+        if jax.process_count() > 1:  # the same host values on every process -> one global array
+            state = jax.device_get(state)
         return jax.device_put(state, self.repl)
 
     def put_batch(self, frames: np.ndarray) -> Array:
@@ -720,11 +723,12 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
                 vals = jax.device_get({k: v for k, v in run(idx).items() if k in sums})
                 for k in sums:
                     sums[k] += float(np.sum(vals[k][: len(idx)]))
-            if tc.n_samples > 0 and _is_main():  # evenly spread over the eval frames
+            if tc.n_samples > 0:  # evenly spread over the eval frames; every process runs the program
                 k = min(tc.n_samples, len(ev_idx), eb)
                 out = run(ev_idx[np.linspace(0, len(ev_idx) - 1, k).round().astype(int)])
                 real, rec = jax.device_get((out["real"][:k], out["recon"][:k]))
-                _write_grid(os.path.join(workdir, "samples", f"recon_{step:07d}.png"), real, rec)
+                if _is_main():
+                    _write_grid(os.path.join(workdir, "samples", f"recon_{step:07d}.png"), real, rec)
             res = {k: v / len(ev_idx) for k, v in sums.items()}
             res["latent_std"] = float(np.sqrt(max(res.pop("z_sq") - res.pop("z_mean") ** 2, 1e-12)))
             _append(metrics_fn, {"kind": "eval", "step": step, **res, "frames": len(ev_idx), "split": eval_pool.split})
