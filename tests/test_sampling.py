@@ -103,3 +103,42 @@ def test_classifier_free_guidance_with_text():
             jax.random.key(0),
             cfg_scale=2.0,
         )
+
+
+def test_precomputed_modulations_give_the_same_samples(setup):
+    """Sampling with every step's adaLN modulations computed before the loop
+    (``sample_precompute_mib``, the default for small row counts) equals the per-step network, for
+    actions and for video, rolled or unrolled; ``apply_modulated`` equals the head's ``__call__``."""
+    import dataclasses
+
+    from flax import nnx
+
+    model, params, batch = setup
+    params = perturb_heads(params, jax.random.key(11), scale=0.2)
+    cfg = model.config
+
+    def variant(mib, unroll=1):
+        heads = {
+            h: dataclasses.replace(getattr(cfg, h), sample_precompute_mib=mib, sample_unroll=unroll)
+            for h in ("action_head", "video_head")
+        }
+        return UVA(dataclasses.replace(cfg, **heads))
+
+    def outputs(m):
+        a = jax.jit(functools.partial(m.sample_actions, num_steps=8))(params, batch, jax.random.key(4))
+        v = jax.jit(functools.partial(m.generate_video, num_iters=2, num_steps=4))(params, batch, jax.random.key(5))
+        return np.asarray(a), np.asarray(v["latents"])
+
+    ref_a, ref_v = outputs(variant(0))
+    for m in (variant(512), variant(512, unroll=0)):
+        a, v = outputs(m)
+        np.testing.assert_allclose(a, ref_a, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(v, ref_v, rtol=1e-4, atol=1e-4)
+    assert np.abs(ref_a).max() > 1e-3 and np.abs(ref_v).std() > 1e-2  # the heads are not trivial
+
+    net = nnx.merge(*nnx.split(model._net(params).action_head.net))
+    x = jax.random.normal(jax.random.key(0), (6, net.in_channels))
+    t = jnp.arange(6) * 100
+    c = jax.random.normal(jax.random.key(1), (6, cfg.trunk.width))
+    np.testing.assert_allclose(net.apply_modulated(x, net.modulations(t, c)), net(x, t, c), rtol=1e-5, atol=1e-6)
+    assert net.modulations(t, c).shape == (6, net.modulation_width)

@@ -114,6 +114,11 @@ class DiffusionHeadConfig:
     # identical for any value; unrolling trades compile time for fewer loop iterations on device
     # (on GPUs each while-loop iteration costs a predicate round trip and kernel launches).
     sample_unroll: int = 1
+    # Sampling without CFG: compute every step's adaLN modulations (they depend on t and z only) in
+    # one batched matmul per block before the loop, when they take at most this many MiB (0 = never).
+    # Same network, same samples (up to float rounding); per step the loop then reads only the MLP
+    # weights (on a GPU at B=1 the step is bound by reading weights, ~3/5 of them adaLN's).
+    sample_precompute_mib: int = 512
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,6 +252,8 @@ class UVAConfig:
         for name, h in (("video_head", self.video_head), ("action_head", self.action_head)):
             if h.x0_clip < 0:
                 err(f"{name}.x0_clip", f"must be >= 0 (0 = off), got {h.x0_clip}")
+            if h.sample_precompute_mib < 0:
+                err(f"{name}.sample_precompute_mib", f"must be >= 0 (0 = never), got {h.sample_precompute_mib}")
             if h.sample_unroll < 0:
                 err(f"{name}.sample_unroll", f"must be >= 0 (0 = fully unrolled), got {h.sample_unroll}")
         if self.trunk.dropout_rng not in ("threefry", "rbg"):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -226,6 +227,11 @@ def training_losses(d: Diffusion, model_fn: ModelFn, x0: Array, t: Array, noise:
     return {"loss": mse + vb, "mse": mse, "vb": vb}
 
 
+def loop_timesteps(d: Diffusion) -> np.ndarray:
+    """The model timestep of each ``p_sample_loop`` iteration j (= ``timestep_map[n - 1 - j]``)."""
+    return np.asarray(d.timestep_map)[::-1].copy()
+
+
 def p_sample_loop(
     d: Diffusion,
     model_fn: ModelFn,
@@ -236,11 +242,15 @@ def p_sample_loop(
     clip_denoised: bool = False,
     x0_clip: float = 0.0,
     unroll: int = 1,
+    step_inputs: Any = None,
 ) -> Array:
     """Ancestral sampling from ``noise`` over all (respaced) steps in one ``fori_loop``.
 
     The initial noise is not scaled; the per-step noise is multiplied by ``temperature`` (official).
     ``unroll``: the loop's unroll factor (0 = all steps unrolled); the result does not depend on it.
+    ``step_inputs``: optional pytree with a leading axis of ``num_steps``, one slice per loop step
+    ``j`` (model step ``loop_timesteps(d)[j]``), computed before the loop; ``model_fn`` is then
+    called as ``model_fn(x, t, step_inputs[j])``.
     """
     n = d.num_steps
     rows = noise.shape[:-1]
@@ -250,7 +260,12 @@ def p_sample_loop(
         k, sub = jax.random.split(k)
         i = n - 1 - j
         t = jnp.full(rows, i, jnp.int32)
-        out = model_fn(x, jnp.asarray(d.timestep_map)[t]).astype(jnp.float32)
+        tm = jnp.asarray(d.timestep_map)[t]
+        if step_inputs is None:
+            out = model_fn(x, tm)
+        else:
+            out = model_fn(x, tm, jax.tree_util.tree_map(lambda a: a[j], step_inputs))
+        out = out.astype(jnp.float32)
         p = p_mean_variance(d, out, x, t, clip_denoised, x0_clip)
         z = jax.random.normal(sub, x.shape, x.dtype)
         nonzero = (i != 0).astype(x.dtype)

@@ -46,7 +46,11 @@ class ResBlock(nnx.Module):
         self.adaLN_modulation = zero_linear(c, 3 * c, rngs=rngs)
 
     def __call__(self, x: Array, y: Array) -> Array:
-        shift, scale, gate = jnp.split(self.adaLN_modulation(jax.nn.silu(y)), 3, axis=-1)
+        return self.modulated(x, self.adaLN_modulation(jax.nn.silu(y)))
+
+    def modulated(self, x: Array, mod: Array) -> Array:
+        """The block given its adaLN output ``mod`` = adaLN_modulation(silu(y)) (..., 3c)."""
+        shift, scale, gate = jnp.split(mod, 3, axis=-1)
         h = modulate(self.in_ln(x), shift, scale)
         h = self.mlp_2(jax.nn.silu(self.mlp_0(h)))
         return x + gate * h
@@ -61,7 +65,10 @@ class FinalLayer(nnx.Module):
         self.adaLN_modulation = zero_linear(c, 2 * c, rngs=rngs)
 
     def __call__(self, x: Array, y: Array) -> Array:
-        shift, scale = jnp.split(self.adaLN_modulation(jax.nn.silu(y)), 2, axis=-1)
+        return self.modulated(x, self.adaLN_modulation(jax.nn.silu(y)))
+
+    def modulated(self, x: Array, mod: Array) -> Array:
+        shift, scale = jnp.split(mod, 2, axis=-1)
         return self.linear(modulate(self.norm_final(x), shift, scale))
 
 
@@ -82,3 +89,27 @@ class SimpleMLPAdaLN(nnx.Module):
         for block in self.res_blocks:
             x = block(x, y)
         return self.final_layer(x, y)
+
+    # The same network split in two for sampling loops: everything that depends only on (t, c),
+    # i.e. the conditioning y and every adaLN modulation, for all steps at once before the loop
+    # (one batched matmul per block instead of one per step), then the x path per step.
+    @property
+    def modulation_width(self) -> int:
+        w = self.input_proj.out_features
+        return 3 * w * len(self.res_blocks) + 2 * w
+
+    def modulations(self, t: Array, c: Array) -> Array:
+        """(t (...,), c (..., Dz)) broadcastable -> every adaLN output, concatenated (..., modulation_width)."""
+        y = self.time_embed(t).astype(c.dtype) + self.cond_embed(c)
+        sy = jax.nn.silu(y)
+        mods = [b.adaLN_modulation(sy) for b in self.res_blocks] + [self.final_layer.adaLN_modulation(sy)]
+        return jnp.concatenate(mods, axis=-1)
+
+    def apply_modulated(self, x: Array, mods: Array, dtype=None) -> Array:
+        """``__call__`` given ``modulations(t, c)``: ``apply_modulated(x, modulations(t, c)) == net(x, t, c)``."""
+        x = self.input_proj(x.astype(dtype or mods.dtype))
+        w3 = mods.shape[-1] - 2 * x.shape[-1]
+        per = w3 // len(self.res_blocks) if self.res_blocks else 0
+        for i, block in enumerate(self.res_blocks):
+            x = block.modulated(x, mods[..., i * per : (i + 1) * per])
+        return self.final_layer.modulated(x, mods[..., w3:])

@@ -442,8 +442,27 @@ class UVA:
         k0, k1 = jax.random.split(key)
         noise = jax.random.normal(k0, (z.shape[0], c), jnp.float32)
         temp = hc.temperature if temperature is None else temperature
+        pre, rows = None, z.shape[0]
+        # a symbolic batch (jax.export) keeps the per-step network: the size is not known statically
+        mib = (
+            d.num_steps * rows * net.modulation_width * jnp.dtype(z.dtype).itemsize / 2**20
+            if isinstance(rows, int)
+            else -1
+        )
+        if z_uncond is None and 0 < mib <= hc.sample_precompute_mib:
+            ts = jnp.asarray(gd.loop_timesteps(d))
+            pre = net.modulations(ts[:, None], z[None])  # (num_steps, rows, modulation_width)
+            fn = lambda x, t, m: net.apply_modulated(x, m)  # noqa: E731
         return gd.p_sample_loop(
-            d, fn, noise, k1, temperature=temp, clip_denoised=clip, x0_clip=hc.x0_clip, unroll=hc.sample_unroll
+            d,
+            fn,
+            noise,
+            k1,
+            temperature=temp,
+            clip_denoised=clip,
+            x0_clip=hc.x0_clip,
+            unroll=hc.sample_unroll,
+            step_inputs=pre,
         )
 
     def _history_tokens(self, params: Params, obs: Mapping[str, Array], key: Array) -> Array:
