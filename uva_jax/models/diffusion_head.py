@@ -105,7 +105,7 @@ class SimpleMLPAdaLN(nnx.Module):
         mods = [b.adaLN_modulation(sy) for b in self.res_blocks] + [self.final_layer.adaLN_modulation(sy)]
         return jnp.concatenate(mods, axis=-1)
 
-    def apply_modulated(self, x: Array, mods: Array, dtype=None) -> Array:
+    def apply_modulated(self, x: Array, mods: Array, dtype: jnp.dtype | None = None) -> Array:
         """``__call__`` given ``modulations(t, c)``: ``apply_modulated(x, modulations(t, c)) == net(x, t, c)``."""
         x = self.input_proj(x.astype(dtype or mods.dtype))
         w3 = mods.shape[-1] - 2 * x.shape[-1]
