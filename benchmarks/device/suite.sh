@@ -5,7 +5,9 @@
 #   bash benchmarks/device/suite.sh train_step    # issue 5: official PyTorch step + ours, same card
 #   bash benchmarks/device/suite.sh latency       # issue 6: official predict_action + our policy
 #   env: T_OFFICIAL, T_OURS (s), CONFIGS, INPUTS, DISPATCH, DTYPES, EXTRA (more benchmark flags, e.g.
-#   "--variant model.trunk.attention=cudnn --profile /tmp/prof"; a profile trace under /tmp/prof* comes back)
+#   "--variant model.trunk.attention=cudnn --profile /tmp/prof"; a profile trace under /tmp/prof* comes back);
+#   latency only: VARIANTS (e.g. "model.action_head.sample_precompute_mib=0 model.action_head.sample_unroll=0")
+#   adds B=1 rows of the paper config for each override set beside the default, T_VARIANTS seconds (120)
 #
 # Needs (carried): .wheels from launch/fetch_device_wheels.sh; .official from
 # benchmarks/official/fetch_official.sh + fetch_wheels.sh (the official code, random weights).
@@ -38,6 +40,12 @@ case $stage in
       --json "$OUT/official_latency.json"
     run ours ${T_OURS:-330} python benchmarks/policy_latency.py --configs ${CONFIGS:-paper,small} \
       --dtypes ${DTYPES:-bf16,fp32} --breakdown --json "$OUT/policy_latency.json" ${EXTRA:-}
+    if [ -n "${VARIANTS:-}" ]; then
+      vflags=(--variant "")
+      for v in $VARIANTS; do vflags+=(--variant "$v"); done
+      run variants ${T_VARIANTS:-120} python benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 1 \
+        --no-streaming --no-video "${vflags[@]}" --json "$OUT/policy_latency_variants.json"
+    fi
     ;;
   *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac
