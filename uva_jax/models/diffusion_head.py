@@ -105,11 +105,11 @@ class SimpleMLPAdaLN(nnx.Module):
         mods = [b.adaLN_modulation(sy) for b in self.res_blocks] + [self.final_layer.adaLN_modulation(sy)]
         return jnp.concatenate(mods, axis=-1)
 
-    def apply_modulated(self, x: Array, mods: Array, dtype: jnp.dtype | None = None) -> Array:
+    def apply_modulated(self, x: Array, mods: Array) -> Array:
         """``__call__`` given ``modulations(t, c)``: ``apply_modulated(x, modulations(t, c)) == net(x, t, c)``."""
-        x = self.input_proj(x.astype(dtype or mods.dtype))
+        x = self.input_proj(x.astype(mods.dtype))
         w3 = mods.shape[-1] - 2 * x.shape[-1]
-        per = w3 // len(self.res_blocks) if self.res_blocks else 0
+        per = 3 * x.shape[-1]
         for i, block in enumerate(self.res_blocks):
             x = block.modulated(x, mods[..., i * per : (i + 1) * per])
         return self.final_layer.modulated(x, mods[..., w3:])
