@@ -142,3 +142,34 @@ def test_precomputed_modulations_give_the_same_samples(setup):
     c = jax.random.normal(jax.random.key(1), (6, cfg.trunk.width))
     np.testing.assert_allclose(net.apply_modulated(x, net.modulations(t, c)), net(x, t, c), rtol=1e-5, atol=1e-6)
     assert net.modulations(t, c).shape == (6, net.modulation_width)
+
+
+def test_precompute_choice_under_a_symbolic_batch():
+    """A ``jax.export`` with a symbolic batch keeps the ``sample_precompute_mib`` guard: both paths are
+    exported, and each call's compiled program holds the (steps, rows, width) modulations only when
+    they fit (here B=1 fits, B=3 does not); both calls equal the in-process sampler."""
+    import re
+
+    cfg = tiny_model_config(**{"action_head.sample_steps": 100, "action_head.sample_precompute_mib": 1})
+    model = UVA(cfg)
+    params = perturb_heads(model.init(jax.random.key(0)), jax.random.key(1), scale=0.2)
+    width = model._net(params).action_head.net.modulation_width
+    assert int(1 // (100 * width * 4 / 2**20)) // cfg.n_actions == 2  # B <= 2 fits in 1 MiB
+
+    def policy(p, frames, key_data):
+        return model.sample_actions(p, {"history_frames": frames}, jax.random.wrap_key_data(key_data))
+
+    (b,) = jax.export.symbolic_shape("b")
+    h = cfg.image_size
+    frames_spec = jax.ShapeDtypeStruct((b, cfg.n_history, h, h, 3), jnp.float32)
+    kd = jax.random.key_data(jax.random.key(7))
+    exp = jax.export.export(jax.jit(policy))(params, frames_spec, kd)
+    assert re.search(r"stablehlo\.(if|case)", exp.mlir_module())
+    for batch, fits in ((1, True), (3, False)):
+        frames = make_batch(cfg, jax.random.key(batch), batch=batch)["history_frames"]
+        got = exp.call(params, frames, kd)
+        ref = jax.jit(policy)(params, frames, kd)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-5)
+        hlo = jax.jit(exp.call).lower(params, frames, kd).compile().as_text()
+        rows = batch * cfg.n_actions
+        assert bool(re.search(rf"\[100,{rows},{width}\]", hlo)) == fits, (batch, fits)

@@ -442,28 +442,36 @@ class UVA:
         k0, k1 = jax.random.split(key)
         noise = jax.random.normal(k0, (z.shape[0], c), jnp.float32)
         temp = hc.temperature if temperature is None else temperature
-        pre, rows = None, z.shape[0]
-        # a symbolic batch (jax.export) keeps the per-step network: the size is not known statically
-        mib = (
-            d.num_steps * rows * net.modulation_width * jnp.dtype(z.dtype).itemsize / 2**20
-            if isinstance(rows, int)
-            else -1
-        )
-        if z_uncond is None and 0 < mib <= hc.sample_precompute_mib:
+        rows = z.shape[0]
+
+        def loop(pre: Array | None) -> Array:
+            f = fn if pre is None else (lambda x, t, m: net.apply_modulated(x, m))  # noqa: E731
+            return gd.p_sample_loop(
+                d,
+                f,
+                noise,
+                k1,
+                temperature=temp,
+                clip_denoised=clip,
+                x0_clip=hc.x0_clip,
+                unroll=hc.sample_unroll,
+                step_inputs=pre,
+            )
+
+        def precomputed() -> Array:
             ts = jnp.asarray(gd.loop_timesteps(d))
-            pre = net.modulations(ts[:, None], z[None])  # (num_steps, rows, modulation_width)
-            fn = lambda x, t, m: net.apply_modulated(x, m)  # noqa: E731
-        return gd.p_sample_loop(
-            d,
-            fn,
-            noise,
-            k1,
-            temperature=temp,
-            clip_denoised=clip,
-            x0_clip=hc.x0_clip,
-            unroll=hc.sample_unroll,
-            step_inputs=pre,
-        )
+            return loop(net.modulations(ts[:, None], z[None]))  # (num_steps, rows, modulation_width)
+
+        # every step's adaLN modulations before the loop, when they fit in sample_precompute_mib
+        row_mib = d.num_steps * net.modulation_width * jnp.dtype(z.dtype).itemsize / 2**20
+        max_rows = int(hc.sample_precompute_mib // row_mib) if z_uncond is None else 0
+        if max_rows < 1:
+            return loop(None)
+        if isinstance(rows, int):
+            return precomputed() if rows <= max_rows else loop(None)
+        # a symbolic batch (jax.export): both paths are exported; once the call's shapes are known
+        # the predicate is a constant and XLA keeps only the taken branch
+        return jax.lax.cond(jnp.asarray(rows) <= max_rows, precomputed, lambda: loop(None))
 
     def _history_tokens(self, params: Params, obs: Mapping[str, Array], key: Array) -> Array:
         return self._tokens(params, obs, "history", key)
