@@ -14,9 +14,9 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from uva_jax.training import checkpoints as ckpt
-from uva_jax.training.checkpoints import CheckpointError, CheckpointManager, CheckpointMismatchError
+from uva_jax.utils.checkpoints import CheckpointError, CheckpointManager, CheckpointMismatchError
 
-LOGGER = "uva_jax.training.checkpoints"
+LOGGER = "uva_jax.utils.checkpoints"
 
 
 def make_params(scale: float = 1.0):

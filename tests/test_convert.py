@@ -277,8 +277,8 @@ def test_cli_official_vae_mar(tmp_path, root):
     from uva_jax.data.transforms import MinMaxNormalizer
     from uva_jax.models.uva import UVA
     from uva_jax.training import init_from
-    from uva_jax.training.checkpoints import read_meta, restore_params
     from uva_jax.training.vae_trainer import load_vae_params
+    from uva_jax.utils.checkpoints import read_meta, restore_params
 
     config = str(root / "configs/uva_pusht.py:tiny")
     model = UVA(tiny_model_config())

@@ -322,8 +322,8 @@ def test_window_trainer_checkpoint_policy_runner(tmp_path):
     from uva_jax.evaluation.runner import RunnerConfig, evaluate
     from uva_jax.serving.dp_policy import DPPolicy
     from uva_jax.serving.policy import Policy
-    from uva_jax.training.checkpoints import read_meta
     from uva_jax.training.trainer import train
+    from uva_jax.utils.checkpoints import read_meta
 
     cfg = _cfg("tiny")
     mcfg = model_config(cfg)

@@ -13,7 +13,7 @@ from conftest import ROOT, tiny_model_config
 from uva_jax.configs_io import load_config
 from uva_jax.data.transforms import MinMaxNormalizer
 from uva_jax.models.uva import UVA
-from uva_jax.training.checkpoints import CheckpointManager
+from uva_jax.utils.checkpoints import CheckpointManager
 
 
 def test_disturbance_presets_change_pixels():

@@ -143,7 +143,7 @@ def test_loader_in_process_errors(setup):
 
 def test_uva_export_cli_from_checkpoint(setup, tmp_path):
     from uva_jax.cli.export import main
-    from uva_jax.training.checkpoints import CheckpointManager
+    from uva_jax.utils.checkpoints import CheckpointManager
 
     model, params, pol, _, _ = setup
     meta = {

@@ -63,7 +63,7 @@ def _multi(dataset, wd, stop_at: int, extra: tuple[str, ...] = ("--no-eval",)) -
 
 
 def _step(wd, step: int, item: str = "state"):
-    from uva_jax.training import checkpoints
+    from uva_jax.utils import checkpoints
 
     return _flat(checkpoints.restore_params(wd / "checkpoints" / str(step), item=item))
 
@@ -107,7 +107,7 @@ def test_two_processes_train_like_one_and_checkpoints_cross_process_counts(tiny_
 def test_iterator_states_of_other_process_counts(tmp_path):
     """A checkpoint's per-process iterator states restore into any process count when they agree
     (they count global batches); when they differ the error names the files and states."""
-    from uva_jax.training import checkpoints
+    from uva_jax.utils import checkpoints
 
     d = tmp_path / "data_iter"
     d.mkdir()
@@ -157,7 +157,7 @@ def test_vae_trainer_on_two_processes_trains_like_one(tmp_path):
     from test_vae_trainer import MICRO_VAE, _episodes
 
     from data_pipelines.writer import write_dataset
-    from uva_jax.training import checkpoints
+    from uva_jax.utils import checkpoints
 
     data = tmp_path / "ds"
     write_dataset(_episodes(), data, metadata={"task": "synthetic"}, val_ratio=0.25)

@@ -204,8 +204,8 @@ def test_nonfinite_skip_counts(tiny_dataset, tmp_path):
 
 def test_stage2_init_from_stage1_ema(tiny_dataset, tmp_path):
     from uva_jax.configs_io import load_config
-    from uva_jax.training import checkpoints
     from uva_jax.training.trainer import Setup, _apply_inits, train
+    from uva_jax.utils import checkpoints
 
     s1 = tiny_cfg(tiny_dataset, num_steps=2, log_every=1, ckpt_every=2)
     s1.model.predict_action = False
@@ -237,7 +237,7 @@ def _train_cmd(dataset, workdir, steps, extra=()):
 
 
 def test_sigkill_and_resume_is_bitwise_exact(tiny_dataset, tmp_path):
-    from uva_jax.training import checkpoints
+    from uva_jax.utils import checkpoints
 
     steps = 7
     env = dict(os.environ, JAX_PLATFORMS="cpu")
@@ -270,8 +270,8 @@ def test_sigkill_and_resume_is_bitwise_exact(tiny_dataset, tmp_path):
 def test_time_limit_saves_and_resume_continues(tiny_dataset, tmp_path):
     """train.time_limit_s: a run out of wall-clock budget checkpoints and exits; the same command
     resumes from there (what a 10-minute GPU call needs)."""
-    from uva_jax.training import checkpoints
     from uva_jax.training.trainer import train
+    from uva_jax.utils import checkpoints
 
     cfg = tiny_cfg(tiny_dataset, num_steps=6, log_every=1, ckpt_every=100, time_limit_s=1e-6)
     out = train(cfg, tmp_path / "wd")

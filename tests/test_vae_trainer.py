@@ -27,8 +27,8 @@ from uva_jax.configs_io import load_config, model_config
 from uva_jax.data.episodes import DataError
 from uva_jax.models.uva import UVA
 from uva_jax.training import vae_trainer as vt
-from uva_jax.training.checkpoints import read_meta, restore_params
 from uva_jax.training.sharding import path_str
+from uva_jax.utils.checkpoints import read_meta, restore_params
 
 MICRO_VAE = {
     "resolution": 16,

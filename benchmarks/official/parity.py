@@ -409,7 +409,7 @@ def stage_jax(args) -> dict:
     from uva_jax.data.transforms import MinMaxNormalizer
     from uva_jax.models.modes import mode_spec
     from uva_jax.models.uva import UVA
-    from uva_jax.training.checkpoints import read_meta, restore_params
+    from uva_jax.utils.checkpoints import read_meta, restore_params
 
     work = Path(args.work)
     t0 = time.time()

@@ -116,7 +116,7 @@ def convert_checkpoint(
     from uva_jax.convert import official as conv
     from uva_jax.convert.torch_io import load_state_dict
     from uva_jax.models.uva import UVA
-    from uva_jax.training.checkpoints import CheckpointManager
+    from uva_jax.utils.checkpoints import CheckpointManager
 
     key = conv.DEFAULT_KEYS[kind] if key is None else key
     if (Path(out) / "0").exists():

@@ -35,7 +35,7 @@ def read_model(path: str | os.PathLike) -> tuple[dict[str, Any], Any, Any]:
     readable step, or a step dir)."""
     from uva_jax.config import uva_config_from_dict
     from uva_jax.models.uva import UVA
-    from uva_jax.training import checkpoints
+    from uva_jax.utils import checkpoints
 
     path = os.path.abspath(os.fspath(path))  # orbax wants absolute paths
     meta = checkpoints.read_meta(path)

@@ -200,7 +200,7 @@ def export_checkpoint(
     from uva_jax.config import uva_config_from_dict
     from uva_jax.models.uva import UVA
     from uva_jax.serving.policy import _with_dtype, window_from_config
-    from uva_jax.training import checkpoints
+    from uva_jax.utils import checkpoints
 
     if (Path(out_dir) / rt.METADATA_FILE).exists() and not kw.get("overwrite", False):
         raise FileExistsError(f"{out_dir} already holds an export (pass overwrite=True / --overwrite)")

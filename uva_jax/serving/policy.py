@@ -184,7 +184,7 @@ class Policy:
         Diffusion Policy checkpoint (``model.name = "dp_cnn"``) gives a
         :class:`uva_jax.serving.dp_policy.DPPolicy`."""
         from uva_jax.models.registry import build_model
-        from uva_jax.training import checkpoints
+        from uva_jax.utils import checkpoints
 
         meta = checkpoints.read_meta(path)
         if "model" not in meta or "normalizers" not in meta:

@@ -25,10 +25,11 @@ import numpy as np
 from uva_jax.config import TASK_MODES
 from uva_jax.configs_io import model_config
 from uva_jax.models.registry import build_model
-from uva_jax.training import checkpoints, init_from, inputs, sharding
+from uva_jax.training import init_from, inputs, sharding
 from uva_jax.training.metrics import MetricWriter, model_flops, peak_flops, step_flops
 from uva_jax.training.optim import EMAConfig, OptimConfig, lr_schedule, make_optimizer
 from uva_jax.training.train_step import TrainState, init_state, make_train_step
+from uva_jax.utils import checkpoints
 
 log = logging.getLogger("uva_jax.training")
 

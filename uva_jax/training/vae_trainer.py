@@ -626,7 +626,7 @@ def _ckpt_dir(path: str) -> str:
 def load_vae_params(path: str | os.PathLike) -> Params:
     """The trained VAE params (pure dict, the layout of UVA ``params["vae"]``) from a VAE workdir, its
     ``checkpoints/`` directory (latest step) or one step's checkpoint directory."""
-    from uva_jax.training import checkpoints
+    from uva_jax.utils import checkpoints
 
     path = _ckpt_dir(os.fspath(path))
     meta = checkpoints.read_meta(path)
@@ -659,7 +659,7 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
     metrics), ``checkpoint`` (the checkpoint directory) and ``resumed_from`` (step or None)."""
     from tqdm import tqdm
 
-    from uva_jax.training.checkpoints import CheckpointManager, read_meta
+    from uva_jax.utils.checkpoints import CheckpointManager, read_meta
 
     cfg = parse_config(config)
     tc = cfg.train
