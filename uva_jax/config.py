@@ -85,7 +85,11 @@ class TrunkConfig:
     # dropout is applied (inference, or attn_dropout=0), XLA otherwise (training with attention
     # dropout keeps the official semantics, with the score matrix rematerialised); "cudnn" = flash
     # attention also in training, WITHOUT attention-probability dropout (a speed option, listed in
-    # docs/FIDELITY.md); "xla" = always XLA. Off GPU, and in fp32, everything runs on XLA.
+    # docs/FIDELITY.md); "pallas" = training with attention dropout runs our Pallas flash kernels
+    # with the dropout inside (official semantics; uva_jax.models.flash_attention; masks from a
+    # counter hash, identical on any mesh), the rest as "auto" (off GPU the kernels run through
+    # Pallas' interpreter: slow, for tests); "xla" = always XLA. Off GPU, and in fp32, "auto" and
+    # "cudnn" run on XLA.
     attention: str = "auto"
     # PRNG behind the blocks' dropout masks: "threefry" (JAX's default; identical on any mesh) or
     # "rbg" (XLA's RngBitGenerator, Philox on GPUs: far fewer integer ops per random bit, a speed
@@ -247,8 +251,8 @@ class UVAConfig:
             bad = [m for m in self.modes if m in ("video", "forward_dynamics", "policy_planner")]
             if bad:
                 err("modes", f"{bad} need a video head but predict_video=False")
-        if self.trunk.attention not in ("auto", "cudnn", "xla"):
-            err("trunk.attention", f"unsupported {self.trunk.attention!r} (auto | cudnn | xla)")
+        if self.trunk.attention not in ("auto", "cudnn", "pallas", "xla"):
+            err("trunk.attention", f"unsupported {self.trunk.attention!r} (auto | cudnn | pallas | xla)")
         for name, h in (("video_head", self.video_head), ("action_head", self.action_head)):
             if h.x0_clip < 0:
                 err(f"{name}.x0_clip", f"must be >= 0 (0 = off), got {h.x0_clip}")

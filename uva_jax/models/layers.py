@@ -108,7 +108,7 @@ class Attention(nnx.Module):
         self.num_heads = num_heads
         self.attn_drop = attn_drop
         self.proj_drop = proj_drop
-        self.attention = attention  # auto | cudnn | xla (see TrunkConfig.attention)
+        self.attention = attention  # auto | cudnn | pallas | xla (see TrunkConfig.attention)
         self.qkv = xavier_linear(dim, 3 * dim, rngs=rngs)
         self.proj = xavier_linear(dim, dim, rngs=rngs)
 
@@ -119,7 +119,12 @@ class Attention(nnx.Module):
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         k_attn, k_proj = split_or_none(key, 2)
         dropping = k_attn is not None and self.attn_drop > 0.0
-        if use_flash_attention(self.attention, q.dtype, dropping):
+        if self.attention == "pallas" and dropping:
+            # our Pallas flash kernels with the dropout inside (official semantics, keyed masks)
+            from uva_jax.models.flash_attention import flash_attention
+
+            out = flash_attention(q, k, v, k_attn, rate=self.attn_drop)
+        elif use_flash_attention(self.attention, q.dtype, dropping):
             # cuDNN fused (flash) attention; with attention="cudnn" in training the
             # attention-probability dropout is not applied (JAX's cuDNN kernel has no keyed dropout)
             out = jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
