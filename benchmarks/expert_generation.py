@@ -29,7 +29,7 @@ def main() -> None:
     init = jax.vmap(samplers.random_state)(jax.random.split(key, args.episodes))
     goals = None
     if args.task == "pusht_m":
-        goals = np.asarray(jax.vmap(samplers.random_goal)(jax.random.split(jax.random.key(1), args.episodes)))
+        goals = np.asarray(jax.vmap(samplers.sample_goal)(jax.random.split(jax.random.key(1), args.episodes)))
     init = np.asarray(init)
     # compile on the first batch shape (timed separately)
     t0 = time.perf_counter()

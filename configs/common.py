@@ -168,7 +168,9 @@ def train(**kw) -> mlc.ConfigDict:
     """Trainer settings; optimizer and EMA defaults are the official ones (AdamW 1e-4, betas
     (0.9, 0.95), wd 0.02, cosine with 1000 warmup steps; EMA power 0.75, max 0.9999)."""
     d = dict(
-        batch_size=32,  # global
+        # global: the official runs launch 8 processes x 32 (scripts/training/*.sh); on fewer GPUs
+        # keep it with train.grad_accum (micro-batches share the batch's mode and mask ratio)
+        batch_size=256,
         num_steps=100_000,
         optim=dict(
             lr=1e-4,

@@ -130,7 +130,7 @@ def get_config(arg: str | None = None):
         cfg.train.optim.update(lr=1e-4, b1=0.95, b2=0.999, eps=1e-8, weight_decay=1e-6, warmup_steps=500)
         cfg.train.ema.update(power=0.75, inv_gamma=1.0, min_value=0.0, max_value=0.9999, update_after_step=0)
     elif variant == "small":  # as uva_pusht.py:small
-        cfg.train.update(num_steps=30_000, ckpt_every=1000, eval_every=5000)
+        cfg.train.update(batch_size=32, num_steps=30_000, ckpt_every=1000, eval_every=5000)
     else:
         cfg.train.update(
             batch_size=8, num_steps=200, log_every=10, ckpt_every=50, val_every=50, val_batches=1, eval_episodes=4

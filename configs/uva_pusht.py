@@ -53,7 +53,7 @@ def get_config(arg: str | None = None):
         )
     cfg.train = common.train()
     if variant == "small":
-        cfg.train.update(num_steps=30_000, ckpt_every=1000, sample_every=5000, eval_every=5000)
+        cfg.train.update(batch_size=32, num_steps=30_000, ckpt_every=1000, sample_every=5000, eval_every=5000)
     elif variant == "tiny":
         cfg.train.update(
             batch_size=8, num_steps=200, log_every=10, ckpt_every=50, val_every=50, val_batches=1, eval_episodes=4

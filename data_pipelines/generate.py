@@ -79,16 +79,20 @@ def assemble_episodes(
     return out, dropped
 
 
-def _pusht_batch(key, n: int, *, goal_mode: str, steps: int, noise_std: float, top_k: int) -> dict[str, Any]:
+def _pusht_batch(
+    key, n: int, *, goal_mode: str, steps: int, noise_std: float, top_k: int, goal_sampler: str = "official"
+) -> dict[str, Any]:
     import jax
 
     from uva_jax.envs.experts import ExpertParams
-    from uva_jax.envs.samplers import random_goal, random_state
+    from uva_jax.envs.samplers import random_state, sample_goal
     from uva_jax.evaluation.expert_rollouts import expert_rollouts
 
     k_state, k_goal, k_run = jax.random.split(key, 3)
     init = np.asarray(jax.vmap(random_state)(jax.random.split(k_state, n)))
-    goals = np.asarray(jax.vmap(random_goal)(jax.random.split(k_goal, n))) if goal_mode == "random" else None
+    goals = None
+    if goal_mode == "random":
+        goals = np.asarray(jax.vmap(lambda k: sample_goal(k, goal_sampler))(jax.random.split(k_goal, n)))
     r = expert_rollouts(
         init, k_run, goals, steps=steps, pixels=True, params=ExpertParams(noise_std=noise_std, top_k=top_k)
     )
@@ -174,6 +178,7 @@ def generate_episodes(
     max_batches: int | None = None,
     stats: dict[str, int] | None = None,
     progress: bool = True,
+    goal_sampler: str = "official",
 ) -> Iterator[Episode]:
     """Yield ``episodes`` expert episodes of ``task`` (fewer if ``max_batches`` runs out first).
 
@@ -198,7 +203,15 @@ def generate_episodes(
                 data = _two_block_batch(k, batch, steps=max_steps, noise_std=noise_std)
             else:
                 goal_mode = "random" if task == "pusht_m" else "fixed"
-                data = _pusht_batch(k, batch, goal_mode=goal_mode, steps=max_steps, noise_std=noise_std, top_k=top_k)
+                data = _pusht_batch(
+                    k,
+                    batch,
+                    goal_mode=goal_mode,
+                    steps=max_steps,
+                    noise_std=noise_std,
+                    top_k=top_k,
+                    goal_sampler=goal_sampler,
+                )
             ids = [f"{task}-s{seed}-{b * batch + i:07d}" for i in range(batch)]
             eps, dropped = assemble_episodes(data, task=task, ids=ids, keep_failures=keep_failures, tail=tail)
             stats["rollouts"] += batch
@@ -232,6 +245,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--val-ratio", type=float, default=0.02)
     p.add_argument("--shard-size", type=int, default=256)
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument(
+        "--goal-sampler", default="official", choices=["official", "walls"], help="PushT-M goal distribution"
+    )
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 
@@ -247,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         max_steps=a.max_steps,
         tail=a.tail,
         stats=stats,
+        goal_sampler=a.goal_sampler,
     )
     meta = {
         "task": a.task,
@@ -257,6 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         "action_units": "absolute agent target position (px, 512x512 workspace)",
         "expert": {"noise_std": a.noise_std, "top_k": a.top_k, "max_steps": a.max_steps, "tail": a.tail},
         "keep_failures": a.keep_failures,
+        **({"goal_sampler": a.goal_sampler} if a.task == "pusht_m" else {}),
         "generation_stats": stats,  # filled while write_dataset consumes the generator
     }
     meta_out = write_dataset(

@@ -22,7 +22,9 @@ def bits(key):
     return jax.random.bits(key, (), jnp.uint32)
 
 
-@pytest.mark.parametrize(("shape", "blocks", "rate"), [((2, 40, 2, 16), (16, 16), 0.3), ((1, 64, 3, 16), (32, 16), 0.1)])
+@pytest.mark.parametrize(
+    ("shape", "blocks", "rate"), [((2, 40, 2, 16), (16, 16), 0.3), ((1, 64, 3, 16), (32, 16), 0.1)]
+)
 def test_kernels_equal_the_xla_definition(shape, blocks, rate):
     q, k, v = qkv(shape)
     w = jax.random.normal(jax.random.key(9), shape)
@@ -59,7 +61,9 @@ def test_mask_rate_keying_and_block_independence():
         assert abs((a == b).mean() - agree) < 0.004
     q, k, v = qkv((2, 64, 2, 16), seed=1)
     out = {
-        blocks: np.asarray(fa.flash_attention(q, k, v, jax.random.key(0), rate=0.2, block_q=blocks[0], block_k=blocks[1]))
+        blocks: np.asarray(
+            fa.flash_attention(q, k, v, jax.random.key(0), rate=0.2, block_q=blocks[0], block_k=blocks[1])
+        )
         for blocks in ((16, 16), (64, 32), (32, 64))
     }
     for o in out.values():

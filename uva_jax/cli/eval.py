@@ -25,7 +25,6 @@ def default_method_name(model) -> str:
 
 def _policy_cmd(args: argparse.Namespace) -> int:
     import jax
-    import numpy as np
 
     from uva_jax.envs import samplers
     from uva_jax.evaluation.disturbances import render_options
@@ -40,8 +39,7 @@ def _policy_cmd(args: argparse.Namespace) -> int:
     init = samplers.states_for_seeds(seeds, args.sampler)
     goals = None
     if args.task == "pusht_m":
-        keys = jax.random.split(jax.random.key(args.seed_start), args.episodes)
-        goals = np.asarray(jax.vmap(samplers.random_goal)(keys))
+        goals = samplers.goals_for_episodes(args.seed_start, args.episodes, args.goal_sampler)
     if args.backend == "mjx":
         from uva_jax.envs.pusht import make_pusht
         from uva_jax.evaluation.backends import MJXBackend
@@ -227,6 +225,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     q.add_argument("--episodes", type=int, default=50)
     q.add_argument("--seed-start", type=int, default=100000)
     q.add_argument("--sampler", default="dp_legacy", choices=["dp_legacy", "gym_pusht"])
+    q.add_argument(
+        "--goal-sampler",
+        default="official",
+        choices=["official", "walls"],
+        help="PushT-M goals: the official env's (origin in 256+-100, any angle) or anywhere with a 20 px wall margin",
+    )
     q.add_argument("--max-steps", type=int, default=300)
     q.add_argument("--num-steps", default=None, help="action diffusion steps (default: the config's)")
     q.add_argument("--disturbance", default="none", choices=["none", "background", "distractors", "goal_color"])

@@ -42,6 +42,7 @@ class PushTPhysics:
 @dataclasses.dataclass(frozen=True)
 class PushTConfig:
     random_goal: bool = False  # PushT-M: goal pose sampled per episode (drawn in the image)
+    goal_sampler: str = "official"  # PushT-M goals: official | walls (samplers.sample_goal)
     pixels: bool = True  # render the 96x96 image observation
     render: RenderOptions = RenderOptions()
     max_steps: int = geo.MAX_EPISODE_STEPS
@@ -56,7 +57,9 @@ class PushTEnv(Env):
     # ---- brax Env API --------------------------------------------------------------------------
     def reset(self, rng: Array) -> State:
         k_state, k_goal = jax.random.split(rng)
-        goal = samplers.random_goal(k_goal) if self.config.random_goal else jnp.asarray(geo.GOAL_POSE)
+        goal = jnp.asarray(geo.GOAL_POSE)
+        if self.config.random_goal:
+            goal = samplers.sample_goal(k_goal, self.config.goal_sampler)
         return self.reset_to_state(samplers.random_state(k_state), goal)
 
     def reset_to_state(self, state5: Array, goal_pose: Array | None = None) -> State:
@@ -70,7 +73,7 @@ class PushTEnv(Env):
         info = {
             "coverage": cov,
             "success": cov > geo.SUCCESS_COVERAGE,
-            "max_reward": self._reward(cov),
+            "max_reward": jnp.zeros(()),  # over the steps taken, as the benchmark scores (not the reset)
             "t": jnp.zeros((), jnp.int32),
         }
         return State(ps, self._obs(ps), jnp.zeros(()), jnp.zeros(()), {}, info)

@@ -61,11 +61,40 @@ def random_state(key: Array) -> Array:
     return jnp.concatenate([agent, block, theta])
 
 
+GOAL_SAMPLERS = ("official", "walls")
+
+
+def official_goal(key: Array) -> Array:
+    """The official PushT-M goal (UVA ``PushTEnv(fix_goal=False)``): body origin uniform in
+    [156, 356]^2 (256 +- 100), angle uniform in [0, 2 pi)."""
+    kx, kt = jax.random.split(key)
+    xy = jax.random.uniform(kx, (2,), jnp.float32, 156.0, 356.0)
+    theta = jax.random.uniform(kt, (1,), jnp.float32, 0.0, 2 * jnp.pi)
+    return jnp.concatenate([xy, theta])
+
+
+def sample_goal(key: Array, sampler: str = "official") -> Array:
+    """A PushT-M goal pose (body origin x, y in px, angle) from ``sampler``: ``official`` (the
+    official env's) or ``walls`` (:func:`random_goal`: anywhere with a 20 px wall margin)."""
+    if sampler == "official":
+        return official_goal(key)
+    if sampler == "walls":
+        return random_goal(key)
+    raise ValueError(f"unknown PushT-M goal sampler {sampler!r} ({' | '.join(GOAL_SAMPLERS)})")
+
+
+def goals_for_episodes(seed_start: int, episodes: int, sampler: str = "official") -> np.ndarray:
+    """The evaluation goals of PushT-M episodes ``seed_start ...``: (episodes, 3)."""
+    keys = jax.random.split(jax.random.key(seed_start), episodes)
+    return np.asarray(jax.vmap(lambda k: sample_goal(k, sampler))(keys))
+
+
 def random_goal(
     key: Array, margin: float = 20.0, cog_lo: float = 110.0, cog_hi: float = 402.0, tries: int = 32
 ) -> Array:
-    """PushT-M goal pose (body origin, angle): COG uniform in [lo, hi]^2, angle uniform; the first of
-    ``tries`` candidates whose every vertex is at least ``margin`` px inside the walls."""
+    """PushT-M goal pose (body origin, angle), the ``walls`` sampler: COG uniform in [lo, hi]^2,
+    angle uniform; the first of ``tries`` candidates whose every vertex is at least ``margin`` px
+    inside the walls (wider than the official sampler's, :func:`official_goal`)."""
     kc, kt = jax.random.split(key)
     cog = jax.random.uniform(kc, (tries, 2), jnp.float32, cog_lo, cog_hi)
     theta = jax.random.uniform(kt, (tries,), jnp.float32, -jnp.pi, jnp.pi)

@@ -89,8 +89,7 @@ def rollout_evaluator(
     init = samplers.states_for_seeds(seeds)
     goals = None
     if task == "pusht_m":
-        keys = jax.random.split(jax.random.key(seed_start), episodes)
-        goals = np.asarray(jax.vmap(samplers.random_goal)(keys))
+        goals = samplers.goals_for_episodes(seed_start, episodes)
     is_dp = getattr(model.config, "name", "uva") == "dp_cnn"
     chunk = model.config.n_actions - (model.config.action_offset if is_dp else 0)
     if int(data_cfg["n_action_steps"]) > chunk:

@@ -84,7 +84,7 @@ def _dot(a: Array, b: Array, contract: tuple[int, int]) -> Array:
     return jax.lax.dot_general(a, b, (((contract[0],), (contract[1],)), ((), ())), preferred_element_type=jnp.float32)
 
 
-def _scores(q, k, rows_n, cols, n, n_pad, scale):
+def _scores(q, k, cols, n, n_pad, scale):
     s = _dot(q, k, (1, 1)) * scale
     if n_pad != n:
         s = jnp.where(cols[None, :] < n, s, -jnp.inf)
@@ -102,30 +102,30 @@ def _fwd_kernel(meta_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, n, n_pad, bk, 
         rs = _row_seed(meta_ref[0].astype(jnp.uint32), bh)
 
     def body(j, carry):
-        m, l, acc = carry
+        m, den, acc = carry
         start = j * bk
         k = k_ref[pl.ds(start, bk), :]
         v = v_ref[pl.ds(start, bk), :]
         cols = start + jnp.arange(bk)
-        s = _scores(q, k, rows, cols, n, n_pad, scale)
+        s = _scores(q, k, cols, n, n_pad, scale)
         m_new = jnp.maximum(m, s.max(axis=-1))
         alpha = jnp.exp(m - m_new)
         p = jnp.exp(s - m_new[:, None])
-        l = l * alpha + p.sum(axis=-1)
+        den = den * alpha + p.sum(axis=-1)
         if dropping:
             p = jnp.where(_keep(rs, rows, cols, n, threshold), p, 0.0)
         acc = acc * alpha[:, None] + _dot(p.astype(v.dtype), v, (1, 0))
-        return m_new, l, acc
+        return m_new, den, acc
 
     init = (jnp.full((bq,), -jnp.inf, jnp.float32), jnp.zeros((bq,), jnp.float32), jnp.zeros((bq, d), jnp.float32))
-    m, l, acc = jax.lax.fori_loop(0, n_pad // bk, body, init)
+    m, den, acc = jax.lax.fori_loop(0, n_pad // bk, body, init)
     inv = 1.0 / (1.0 - threshold / 2**24) if dropping else 1.0
-    o_ref[...] = (acc * (inv / l)[:, None]).astype(o_ref.dtype)
-    lse_ref[...] = m + jnp.log(l)
+    o_ref[...] = (acc * (inv / den)[:, None]).astype(o_ref.dtype)
+    lse_ref[...] = m + jnp.log(den)
 
 
 def _probs(q, k, lse, rows, cols, n, n_pad, scale):
-    return jnp.exp(_scores(q, k, rows, cols, n, n_pad, scale) - lse[:, None])
+    return jnp.exp(_scores(q, k, cols, n, n_pad, scale) - lse[:, None])
 
 
 def _dkdv_kernel(
@@ -169,7 +169,9 @@ def _dkdv_kernel(
     dv_ref[...] = dv.astype(dv_ref.dtype)
 
 
-def _dq_kernel(meta_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dq_ref, *, n, n_pad, bk, scale, threshold, heads):
+def _dq_kernel(
+    meta_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dq_ref, *, n, n_pad, bk, scale, threshold, heads
+):
     i, b, h = pl.program_id(0), pl.program_id(1), pl.program_id(2)
     q = q_ref[...]
     do = do_ref[...]
@@ -350,7 +352,9 @@ def flash_attention(
     ``key`` is None) @ v, layout (B, N, heads, d). Differentiable in q, k, v. Runs the Triton
     kernels on GPUs, the same kernels through Pallas' interpreter elsewhere (slow; for tests)."""
     if q.shape != k.shape or q.shape != v.shape or q.ndim != 4:
-        raise ValueError(f"flash_attention needs q, k, v of one shape (B, N, heads, d), got {q.shape} {k.shape} {v.shape}")
+        raise ValueError(
+            f"flash_attention needs q, k, v of one shape (B, N, heads, d), got {q.shape} {k.shape} {v.shape}"
+        )
     if key is None:
         rate = 0.0
     seed = jnp.zeros((), jnp.uint32) if key is None else jax.random.bits(key, (), jnp.uint32)
