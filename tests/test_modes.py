@@ -135,3 +135,44 @@ def test_masked_dispatch_equals_switch():
         for x, y in zip(jax.tree.leaves(ga), jax.tree.leaves(gb), strict=True):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
     assert len(seen) >= 3
+
+
+def test_micro_batches_share_the_mode_and_mask_ratio(setup):
+    """Gradient accumulation: ``compute_loss(..., batch_key=K)`` draws the task mode and the mask
+    ratio from K (shared by the micro-batches of one step, as the official single batch has one
+    of each), per-example draws from its own key; the accumulated train step is the mean of such
+    micro-batch losses."""
+    import optax
+
+    from uva_jax.models import masking
+    from uva_jax.training.train_step import init_state, make_train_step, step_key
+
+    model, params, batch, other = setup
+    s = model.config.tokens_per_frame
+    tube = jax.jit(lambda k, rk: masking.random_tube_mask(k, 2, s, 0.7, ratio_key=rk))
+    for i in range(6):
+        k = jax.random.key(100 + i)
+        masks = [np.asarray(tube(jax.random.key(j), k)) for j in range(4)]
+        assert len({int(c) for m in masks for c in m.sum(-1)}) == 1  # one ratio for all micro-batches
+        assert any(not np.array_equal(masks[0], m) for m in masks[1:])  # per-example orders differ
+    loss = jax.jit(lambda p, b, k, bk: model.compute_loss(p, b, k, batch_key=bk))
+    modes = []
+    for i in range(6):
+        k = jax.random.key(200 + i)
+        per = {int(loss(params, batch, jax.random.fold_in(k, j), k)[1]["mode"]) for j in range(3)}
+        assert len(per) == 1
+        modes.append(per.pop())
+    assert len(set(modes)) > 1  # but it changes from step to step
+
+    tx = optax.sgd(0.0)
+    state = init_state(model, tx, jax.random.key(3))
+    big = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch, other)
+    step_fn = jax.jit(make_train_step(model, tx, None, grad_accum=2))
+    for step in range(3):
+        st = state.replace(step=jnp.asarray(step, jnp.int32))
+        _, m = step_fn(st, big)
+        key = step_key(st)
+        p = {**st.params, **st.frozen}
+        micro = [jax.tree.map(lambda x, j=j: x[2 * j : 2 * j + 2], big) for j in range(2)]
+        ref = np.mean([float(loss(p, mb, jax.random.fold_in(key, j), key)[0]) for j, mb in enumerate(micro)])
+        np.testing.assert_allclose(float(m["loss"]), ref, rtol=2e-5)

@@ -6,7 +6,7 @@ with the same pure functional model contract as :class:`uva_jax.models.uva.UVA` 
 trainer, checkpoints, serving policy and evaluation runner take it unchanged:
 
 - ``init(key) -> params`` (nested dict; no frozen part), ``abstract_params()``
-- ``compute_loss(params, batch, key, *, mode=None, train=True) -> (loss, metrics)``
+- ``compute_loss(params, batch, key, *, mode=None, train=True, batch_key=None) -> (loss, metrics)``
 - ``sample_actions(params, obs, key, *, num_steps=None) -> (B, horizon, act_dim)`` normalised
   actions (the whole predicted horizon; the executable chunk starts at ``config.action_offset``
   = ``n_obs_steps - 1``, DP's ``action_pred[:, To - 1:]``).
@@ -590,9 +590,13 @@ class DiffusionPolicyCNN:
         *,
         mode: str | None = None,
         train: bool = True,
+        batch_key: Array | None = None,
     ) -> tuple[Array, dict[str, Array]]:
         """DP's ``compute_loss``: noise the action horizon at a random step, MSE of the prediction
-        (epsilon or x0) over all elements. ``train`` picks the random (True) or centre crop."""
+        (epsilon or x0) over all elements. ``train`` picks the random (True) or centre crop.
+        ``batch_key`` (the contract's per-batch key under gradient accumulation) is unused: every
+        draw here is per example."""
+        del batch_key
         cfg = self.config
         if mode not in (None, "policy"):
             raise ValueError(f"dp_cnn has only the 'policy' mode, got mode={mode!r}")

@@ -38,10 +38,19 @@ def mask_from_orders(orders: Array, num_masked: Array | int) -> Array:
 
 
 def random_tube_mask(
-    key: Array, batch: int, seq: int, min_ratio: float, std: float = 0.25, per_example: bool = False
+    key: Array,
+    batch: int,
+    seq: int,
+    min_ratio: float,
+    std: float = 0.25,
+    per_example: bool = False,
+    ratio_key: Array | None = None,
 ) -> Array:
-    """Training mask: one ratio per batch (official) or per example; ``ceil(S * ratio)`` masked."""
+    """Training mask: one ratio per batch (official) or per example; ``ceil(S * ratio)`` masked.
+    ``ratio_key``: draw the ratio from it instead of ``key`` (micro-batches of one batch share it)."""
     k_ratio, k_order = jax.random.split(key)
+    if ratio_key is not None:
+        k_ratio = jax.random.split(ratio_key)[0]
     ratio = sample_mask_ratio(k_ratio, min_ratio, std, (batch,) if per_example else ())
     num = jnp.ceil(seq * ratio).astype(jnp.int32)
     return mask_from_orders(sample_orders(k_order, batch, seq), num)

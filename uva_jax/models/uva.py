@@ -4,7 +4,7 @@
 plain nested dict (``UVA.init``) passed explicitly to every call, so each call is a pure function
 that can be ``jax.jit``-ed, differentiated and sharded:
 
-- ``compute_loss(params, batch, key, *, mode=None, train=True) -> (loss, metrics)``
+- ``compute_loss(params, batch, key, *, mode=None, train=True, batch_key=None) -> (loss, metrics)``
 - ``sample_actions(params, obs, key, *, num_steps=None) -> (B, A, act_dim)`` (normalised actions)
 - ``generate_video(params, obs, key, *, num_iters=None, actions=None) -> dict``
 - ``infer_actions_from_video(params, frames, key) -> (B, A, act_dim)``
@@ -205,15 +205,26 @@ class UVA:
         *,
         mode: str | None = None,
         train: bool = True,
+        batch_key: Array | None = None,
     ) -> tuple[Array, dict[str, Array]]:
         """Masked multi-mode loss. ``mode=None`` samples one of ``config.modes`` per batch (or per
-        example when ``config.per_example_modes``) from ``key``; a mode name fixes it (static)."""
+        example when ``config.per_example_modes``) from ``key``; a mode name fixes it (static).
+
+        ``batch_key``: when ``batch`` is one micro-batch of a larger batch (gradient accumulation),
+        the per-batch draws -- the task mode and the mask ratio -- come from this key, shared by all
+        micro-batches, so the accumulated step is one mode and one ratio as the official single
+        batch is; everything per example still comes from ``key``. None: from ``key``."""
         cfg = self.config
         k_hist, k_fut, k_mask, k_mode, k_drop, k_text, k_loss = jax.random.split(key, 7)
+        k_ratio = None
+        if batch_key is not None:
+            _, _, k_ratio, k_mode, _, _, _ = jax.random.split(batch_key, 7)
         history = self._tokens(params, batch, "history", k_hist)
         future = self._tokens(params, batch, "future", k_fut)
         b = future.shape[0]
-        mask = masking.random_tube_mask(k_mask, b, cfg.tokens_per_frame, cfg.mask_ratio_min, cfg.mask_ratio_std)
+        mask = masking.random_tube_mask(
+            k_mask, b, cfg.tokens_per_frame, cfg.mask_ratio_min, cfg.mask_ratio_std, ratio_key=k_ratio
+        )
         has_actions = batch.get("has_actions")
         text_drop = None
         if cfg.text_dim and train:

@@ -72,8 +72,8 @@ def make_train_step(
     """``(state, batch) -> (state, metrics)``; metrics are scalars (loss, per-head losses, the mode
     index, grad_norm, lr, ema_decay, finite)."""
 
-    def loss_fn(params, frozen, batch, key):
-        return model.compute_loss({**params, **frozen}, batch, key, train=True)
+    def loss_fn(params, frozen, batch, key, batch_key=None):
+        return model.compute_loss({**params, **frozen}, batch, key, train=True, batch_key=batch_key)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
@@ -90,7 +90,8 @@ def make_train_step(
 
         def body(carry, inp):
             i, mb = inp
-            (loss, m), g = grad_fn(state.params, state.frozen, mb, jax.random.fold_in(key, i))
+            # per-example draws from the micro-batch's key; the mode and mask ratio from the step's
+            (loss, m), g = grad_fn(state.params, state.frozen, mb, jax.random.fold_in(key, i), key)
             gsum, lsum = carry
             return (jax.tree.map(jnp.add, gsum, g), lsum + loss), m
 
