@@ -3,8 +3,9 @@
 :func:`write_dataset` streams the episodes twice through a local staging file (so memory stays at
 one episode): pass 1 validates every episode and fixes the schema, then the train/val split is
 drawn **by episode** from ``seed``; pass 2 writes the shards and accumulates the normalisation
-statistics over the train split. Everything goes into a temporary sibling directory that is renamed
-onto ``out_dir`` at the end, so a crash never leaves a half-written dataset.
+statistics over all episodes (as the official normaliser). Everything goes into a temporary
+sibling directory that is renamed onto ``out_dir`` at the end, so a crash never leaves a
+half-written dataset.
 """
 
 from __future__ import annotations
@@ -177,7 +178,7 @@ def write_dataset(
         counts = {"train": int((~is_val).sum()), "val": int(is_val.sum())}
         features = storage.build_features(schema)
 
-        # pass 2: write the shards and the train statistics
+        # pass 2: write the shards and the statistics (all splits)
         num_shards = {s: -(-counts[s] // shard_size) for s in storage.SPLITS}
         shards: dict[str, list[dict[str, Any]]] = {s: [] for s in storage.SPLITS}
         writers: dict[str, Any] = {}
@@ -203,10 +204,11 @@ def write_dataset(
                 steps[split] += ep["length"]
                 with_actions[split] += int(ep["has_actions"])
                 ids_per_split[split].append(ep["episode_id"])
-                if split == "train":
-                    for k in STAT_FIELDS:
-                        if ep.get(k) is not None:
-                            stats[k].update(ep[k])
+                # over every episode, validation included: the official normaliser is fit on the
+                # whole replay buffer (PushTImageDataset.get_normalizer)
+                for k in STAT_FIELDS:
+                    if ep.get(k) is not None:
+                        stats[k].update(ep[k])
         for w in writers.values():
             w.close()
         os.remove(staging)
@@ -256,7 +258,7 @@ def write_dataset(
             "created_unix": time.time(),
         }
         norm = {k: r for k, s in stats.items() if (r := s.result()) is not None}
-        norm["split"] = "train"
+        norm["split"] = "all"
         with open(os.path.join(tmp, storage.METADATA_FILE), "w") as fh:
             json.dump(meta, fh, indent=1)
         with open(os.path.join(tmp, storage.NORM_STATS_FILE), "w") as fh:

@@ -81,17 +81,17 @@ def test_round_trip(written):
     assert {"frames", "actions", "agent_pos", "state", "goal_pose", "language"} <= set(m["fields"])
     assert m["splits"]["train"]["steps"] == sum(len(e["actions"]) for e in train)
 
-    # norm stats: train split only
-    acts = np.concatenate([want[i]["actions"] for i in ids_train]).astype(np.float64)
+    # norm stats: every episode, validation included (the official normaliser sees the whole buffer)
+    acts = np.concatenate([e["actions"] for e in eps]).astype(np.float64)
     ns = train.norm_stats
     np.testing.assert_allclose(ns["actions"]["min"], acts.min(0), rtol=1e-6)
     np.testing.assert_allclose(ns["actions"]["max"], acts.max(0), rtol=1e-6)
     np.testing.assert_allclose(ns["actions"]["mean"], acts.mean(0), rtol=1e-6)
     np.testing.assert_allclose(ns["actions"]["std"], acts.std(0), rtol=1e-5)
-    pos = np.concatenate([want[i]["agent_pos"] for i in ids_train]).astype(np.float64)
+    pos = np.concatenate([e["agent_pos"] for e in eps]).astype(np.float64)
     np.testing.assert_allclose(ns["agent_pos"]["mean"], pos.mean(0), rtol=1e-6)
-    all_acts = np.concatenate([e["actions"] for e in eps]).astype(np.float64)
-    assert not np.allclose(ns["actions"]["mean"], all_acts.mean(0))
+    train_acts = np.concatenate([want[i]["actions"] for i in ids_train]).astype(np.float64)
+    assert not np.allclose(ns["actions"]["mean"], train_acts.mean(0)) and ns["split"] == "all"
 
 
 def test_split_deterministic_given_seed(tmp_path):
@@ -212,7 +212,7 @@ def test_overwrite_is_explicit(written):
     write_dataset(_episodes(3), out, metadata={"task": "new"}, overwrite=True, val_ratio=0.0)
     src = open_dataset(out)
     assert len(src) == 3 and src.metadata["task"] == "new"
-    assert json.loads((out / "norm_stats.json").read_text())["split"] == "train"
+    assert json.loads((out / "norm_stats.json").read_text())["split"] == "all"
     assert [p for p in os.listdir(out.parent) if p.startswith(".")] == []
 
 

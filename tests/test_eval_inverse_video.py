@@ -131,7 +131,7 @@ def test_inverse_command(trained, tmp_path, capsys):
     res = json.loads((out / "inverse.json").read_text())
     names = [r["name"] for r in res["rows"]]
     assert names[0] == "UVA inverse dynamics" and names[1].startswith("two-frame IDM")
-    assert names[2:] == ["UVA policy (reference)", "zero motion (hold agent position)", "mean action (train split)"]
+    assert names[2:] == ["UVA policy (reference)", "zero motion (hold agent position)", "mean action (all episodes)"]
     for r in res["rows"]:
         assert r["n_windows"] == 6 and len(r["per_step"]) == 4
         assert np.isfinite(r["l2_mean"]) and r["ci95"][0] <= r["l2_mean"] <= r["ci95"][1]

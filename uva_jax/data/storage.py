@@ -4,7 +4,7 @@ Layout of a dataset directory (written by :func:`data_pipelines.writer.write_dat
 
     DIR/
       metadata.json                  # shapes, fps, units, counts, shards, field list, ...
-      norm_stats.json                # per-dim min/max/mean/std of actions / agent_pos (train split)
+      norm_stats.json                # per-dim min/max/mean/std of actions / agent_pos (all splits)
       dataset_info.json, features.json   # TFDS metadata
       uva_episodes-train.array_record-00000-of-0000N
       uva_episodes-val.array_record-00000-of-0000M

@@ -18,7 +18,7 @@ absolute agent target positions), averaged over the steps of a chunk and over wi
   dynamics (no future frames);
 * **zero motion**: the agent stays where it is (every action = the agent position at the last
   history frame; meaningful because PushT actions are absolute target positions);
-* **mean action**: the train split's per-dimension mean action for every step.
+* **mean action**: the dataset's per-dimension mean action (``norm_stats.json``) for every step.
 """
 
 from __future__ import annotations
@@ -342,7 +342,8 @@ def evaluate_inverse(
     stats = info["norm_stats"].get("actions") or {}
     if "mean" in stats:
         mean = np.asarray(stats["mean"], np.float32)
-        add("mean action (train split)", "none", np.broadcast_to(mean, true.shape).copy())
+        where = "train split" if info["norm_stats"].get("split", "train") == "train" else "all episodes"
+        add(f"mean action ({where})", "none", np.broadcast_to(mean, true.shape).copy())
 
     return {
         "command": "uva-eval inverse",

@@ -1,5 +1,5 @@
 """Training inputs from a config: dataset(s) on disk -> grain iterator of host-local numpy batches,
-the normalizers (fitted on the train split, saved with checkpoints), and a fixed validation set."""
+the normalizers (the dataset's norm_stats.json, saved with checkpoints), and a fixed validation set."""
 
 from __future__ import annotations
 
