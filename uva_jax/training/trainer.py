@@ -160,6 +160,14 @@ def _checkpoint_path(path: str | Path) -> Path:
 
 def _apply_inits(setup: Setup, state: TrainState) -> TrainState:
     t = setup.cfg.train
+    trunk = getattr(setup.model_cfg, "trunk", None)
+    if not t.get("init_from", "") and trunk is not None and trunk.width >= 768:
+        log.warning(
+            "training a %d-wide trunk from random weights: the official recipe starts it from MAR-B "
+            "(`uva-convert mar --ckpt checkpoint-last.pth --out DIR`, then --config.train.init_from=DIR) "
+            "and trains two stages (config arg stage=1, then stage=2 with init_from the stage-1 run)",
+            trunk.width,
+        )
     if t.get("init_from", ""):
         src = checkpoints.restore_params(_checkpoint_path(t.init_from))
         params, rep = init_from.merge_matching(state.params, src)
