@@ -99,3 +99,66 @@ def test_same_result_on_a_sharded_batch():
     np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)
     for a, b in zip(got[1], ref[1], strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_trunk_pallas_attention_in_training():
+    """``trunk.attention=pallas``: the trunk's training pass runs the kernels with its attention
+    key (equal to the XLA definition with the same key), eval is unchanged, and one loss + grads
+    on a (2, 4) mesh with the batch sharded equal one device's."""
+    import dataclasses
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from conftest import make_batch, tiny_model_config
+
+    from uva_jax.models.uva import UVA
+    from uva_jax.training import sharding
+
+    cfg = tiny_model_config()
+    pal = dataclasses.replace(cfg, trunk=dataclasses.replace(cfg.trunk, attention="pallas", attn_dropout=0.2))
+    model = UVA(pal)
+    params = model.init(jax.random.key(0))
+    batch = make_batch(pal, jax.random.key(1), batch=8, frames=False)
+    loss = jax.jit(lambda p, b, k: model.compute_loss(p, b, k, mode="policy_planner")[0])
+    base = float(loss(params, batch, jax.random.key(2)))
+    assert base == float(loss(params, batch, jax.random.key(2)))  # deterministic per key
+    assert base != float(loss(params, batch, jax.random.key(3)))
+
+    calls = []
+    real = fa.flash_attention
+
+    def as_reference(q, k, v, key, *, rate, **kw):
+        calls.append(rate)
+        return fa.reference_attention(q, k, v, bits(key), rate)
+
+    try:
+        fa.flash_attention = as_reference
+        ref = float(
+            jax.jit(lambda p, b, k: model.compute_loss(p, b, k, mode="policy_planner")[0])(
+                params, batch, jax.random.key(2)
+            )
+        )
+    finally:
+        fa.flash_attention = real
+    assert calls and set(calls) == {0.2}
+    np.testing.assert_allclose(base, ref, rtol=1e-5)
+    xla = UVA(dataclasses.replace(pal, trunk=dataclasses.replace(pal.trunk, attention="xla")))
+    obs = {"history_frames": make_batch(pal, jax.random.key(4), batch=2)["history_frames"]}
+    np.testing.assert_allclose(
+        model.sample_actions(params, obs, jax.random.key(5)),
+        xla.sample_actions(params, obs, jax.random.key(5)),
+        rtol=1e-5,
+        atol=1e-6,
+    )  # eval: no attention dropout, same function
+
+    grad = jax.jit(jax.value_and_grad(lambda p, b, k: model.compute_loss(p, b, k, mode="policy_planner")[0]))
+    v1, g1 = grad(params, batch, jax.random.key(2))
+    mesh = sharding.make_mesh(2, 4, devices=jax.devices()[:8])
+    with jax.set_mesh(mesh):
+        b8 = sharding.global_batch(jax.device_get(batch), mesh)
+        p8 = jax.device_put(params, NamedSharding(mesh, P()))
+        v8, g8 = grad(p8, b8, jax.random.key(2))
+    np.testing.assert_allclose(float(v8), float(v1), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g8), jax.tree.leaves(g1), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
