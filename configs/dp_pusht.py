@@ -14,7 +14,7 @@ Arg: ``VARIANT[,history=N]``.
   is common.train()'s 100k (DP trained 3050 epochs over <= 90 episodes).
 - ``small``: a one-GPU budget comparable to ``uva_pusht.py:small`` (6.96 M trainable): ResNet widths
   halved (32..256), UNet down_dims (64, 128, 256); 7,700,546 parameters (2,811,264 encoder +
-  4,889,282 UNet). Trainer settings as ``uva_pusht.py:small`` (common.train() optimizer / EMA).
+  4,889,282 UNet). DP's optimizer / EMA as ``paper``; batch 32 and 30k steps as ``uva_pusht.py:small``.
 - ``tiny``: CPU tests (32x32 frames, crop 28, 2-stage ResNet of width 16/32, UNet (16, 32), horizon
   8, 10 inference steps); 80,874 parameters.
 
@@ -125,11 +125,11 @@ def get_config(arg: str | None = None):
             cfg.model.update(resnet_widths=(32, 64, 128, 256), down_dims=(64, 128, 256))
     cfg.data = _data(horizon, n_obs, n_act)
     cfg.train = common.train()
-    if variant == "paper":  # DP's own optimizer / EMA / batch (train_diffusion_unet_hybrid_workspace.yaml)
+    if variant in ("paper", "small"):  # DP's own optimizer / EMA (train_diffusion_unet_hybrid_workspace.yaml)
         cfg.train.batch_size = 64
         cfg.train.optim.update(lr=1e-4, b1=0.95, b2=0.999, eps=1e-8, weight_decay=1e-6, warmup_steps=500)
         cfg.train.ema.update(power=0.75, inv_gamma=1.0, min_value=0.0, max_value=0.9999, update_after_step=0)
-    elif variant == "small":  # as uva_pusht.py:small
+    if variant == "small":  # the batch and step budget of uva_pusht.py:small
         cfg.train.update(batch_size=32, num_steps=30_000, ckpt_every=1000, eval_every=5000)
     else:
         cfg.train.update(

@@ -135,7 +135,9 @@ def policy_tables(policy: list[tuple[Path, dict[str, Any]]]) -> list[str]:
         "### Policy learning in simulation (mean score; paper Table 1)",
         "",
         "Ours: mean of the per-episode max coverage score in MJX over the evaluated seeds, 95 % interval "
-        "(normal approximation), n = episodes. Paper numbers in parentheses.",
+        "(normal approximation), n = episodes, of the checkpoint evaluated (the final one unless stated). "
+        "Paper numbers in parentheses: the best checkpoint of rollouts on the 50 test seeds (the UVA and "
+        "Diffusion Policy protocol; `uva-eval policy --all-checkpoints` reports both).",
         "",
         "| method | PushT | PushT-M |",
         "| --- | --- | --- |",

@@ -74,3 +74,45 @@ def test_eval_policy_cross_simulator_gym_backend(tmp_path):
     assert runs["gym"]["method"] == "UVA" and runs["gym"]["n_history"] == cfg.n_history
     # 4 steps of an untrained policy barely move the T: both simulators score the initial coverage
     assert abs(runs["gym"]["mean_score"] - runs["mjx"]["mean_score"]) < 0.05
+
+
+def test_eval_policy_all_checkpoints(tmp_path, monkeypatch):
+    """``--all-checkpoints``: every kept step through one compiled policy with its params swapped
+    (its actions are that step's policy's); each step's score equals evaluating that step dir
+    alone; last and best are reported."""
+    from conftest import perturb_heads
+
+    from uva_jax.cli.eval import main
+    from uva_jax.evaluation import runner
+    from uva_jax.serving.policy import Policy
+    from uva_jax.utils import checkpoints
+
+    cfg = _tiny_checkpoint(tmp_path / "ckpt")
+    meta = checkpoints.read_meta(tmp_path / "ckpt")
+    ck = CheckpointManager(tmp_path / "ckpt", save_every=1, async_save=False)
+    params = perturb_heads(UVA(cfg).init(jax.random.key(0)), jax.random.key(5), scale=0.5)
+    ck.save(2, state={"step": np.ones((), np.int32)}, params=params, meta=meta, force=True)
+    ck.close()
+    obs = {"pixels": np.random.default_rng(0).integers(0, 256, (2, 4, 96, 96, 3), dtype=np.uint8)}
+    seen, real = [], runner.evaluate
+
+    def spy(backend, policy, *a, **kw):
+        seen.append(np.asarray(policy(None, obs, jax.random.key(3))))
+        return real(backend, policy, *a, **kw)
+
+    monkeypatch.setattr(runner, "evaluate", spy)
+    base = ["--episodes", "2", "--max-steps", "6", "--num-steps", "2", "--videos", "0", "--no-progress"]
+    out = tmp_path / "all"
+    assert main(["policy", "--checkpoint", str(tmp_path / "ckpt"), "--all-checkpoints", "--out", str(out), *base]) == 0
+    s = json.loads((out / "checkpoints.json").read_text())
+    assert [r["step"] for r in s["steps"]] == [1, 2] and s["last"]["step"] == 2
+    assert s["best_on_test_seeds"]["mean_score"] == max(r["mean_score"] for r in s["steps"])
+    assert len(seen) == 2 and not np.allclose(seen[0], seen[1])  # the params were swapped
+    for i, r in enumerate(s["steps"]):
+        step_dir = tmp_path / "ckpt" / str(r["step"])
+        alone_pol = Policy.from_checkpoint(step_dir, num_steps="2")
+        np.testing.assert_allclose(seen[i], alone_pol.runner_policy()(None, obs, jax.random.key(3)), atol=1e-5)
+        one = tmp_path / f"one{r['step']}"
+        assert main(["policy", "--checkpoint", str(step_dir), "--out", str(one), *base]) == 0
+        alone = json.loads((one / "summary.json").read_text())
+        np.testing.assert_allclose(alone["mean_score"], r["mean_score"], rtol=1e-6)

@@ -58,10 +58,12 @@ def _policy_cmd(args: argparse.Namespace) -> int:
         n_video=args.videos,
         progress=not args.no_progress,
     )
+    out = Path(args.out)
+    if args.all_checkpoints:
+        return _policy_over_checkpoints(args, pol, backend, init, seeds, goals, rc, out)
     res = evaluate(
         backend, pol.runner_policy(), None, init, jax.random.key(args.seed), seeds=seeds, goals=goals, config=rc
     )
-    out = Path(args.out)
     res.write(out)
     s = res.summary()
     s.update(
@@ -82,6 +84,53 @@ def _policy_cmd(args: argparse.Namespace) -> int:
         f"{s['success_rate']:>9.3f}  [{lo:.3f}, {hi:.3f}]"
     )
     print(f"wrote {out}/summary.json, per_seed.json and {len(res.videos)} rollout video(s)")
+    return 0
+
+
+def _policy_over_checkpoints(args, pol, backend, init, seeds, goals, rc, out: Path) -> int:
+    """Every kept step of a checkpoints dir on the same seeds (one compiled policy, params swapped).
+
+    The UVA and Diffusion Policy papers report the best checkpoint of rollouts on the test seeds;
+    ``checkpoints.json`` gives each step's score, the last step's and that maximum (labelled as
+    selected on the test seeds, so not a held-out estimate)."""
+    import jax
+
+    from uva_jax.evaluation.runner import evaluate
+    from uva_jax.utils import checkpoints
+
+    steps = checkpoints.list_steps(args.checkpoint)
+    if not steps:
+        raise SystemExit(f"uva-eval policy --all-checkpoints: no checkpoint steps in {args.checkpoint}")
+    target = pol.model.abstract_params()
+    rows = []
+    for step in steps:
+        params = checkpoints.restore_params(Path(args.checkpoint) / str(step), target=target)
+        pol.params = jax.device_put(params, pol.device)
+        res = evaluate(
+            backend, pol.runner_policy(), None, init, jax.random.key(args.seed), seeds=seeds, goals=goals, config=rc
+        )
+        res.write(out / f"step_{step}")
+        s = res.summary()
+        rows.append({"step": step, **{k: s[k] for k in ("mean_score", "success_rate", "n_episodes")}})
+        print(f"step {step:>8}: mean score {s['mean_score']:.3f}  success {s['success_rate']:.3f}")
+    best = max(rows, key=lambda r: r["mean_score"])
+    summary = {
+        "checkpoint": str(args.checkpoint),
+        "task": args.task,
+        "backend": args.backend,
+        "seeds": [seeds[0], seeds[-1]],
+        "method": args.method or default_method_name(pol.model),
+        "steps": rows,
+        "last": rows[-1],
+        "best_on_test_seeds": best,
+        "note": "best_on_test_seeds is the papers' protocol (checkpoint picked on the evaluation seeds)",
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "checkpoints.json").write_text(json.dumps(summary, indent=2))
+    print(
+        f"last (step {rows[-1]['step']}): {rows[-1]['mean_score']:.3f}; best on the test seeds (step "
+        f"{best['step']}): {best['mean_score']:.3f}; wrote {out}/checkpoints.json"
+    )
     return 0
 
 
@@ -239,6 +288,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     q.add_argument("--seed", type=int, default=0, help="policy sampling seed")
     q.add_argument("--out", default="eval_out")
     q.add_argument("--method", default=None, help="name in the results tables (default: from the checkpoint)")
+    q.add_argument(
+        "--all-checkpoints",
+        action="store_true",
+        help="evaluate every kept step of --checkpoint (the papers' best-checkpoint protocol; checkpoints.json)",
+    )
     q.add_argument("--no-progress", action="store_true")
     v = sub.add_parser("inverse", help="inverse dynamics on held-out windows: action L2 vs baselines")
     v.add_argument("--checkpoint", required=True, help="a checkpoints/ dir (uva-train) or a step dir")

@@ -92,6 +92,13 @@ def build_inputs(cfg: Any, model_cfg: UVAConfig, *, global_batch: int, seed: int
         raise DataError(
             "dataset has no action statistics but the model predicts actions", source=srcs[0][0], field="actions"
         )
+    if getattr(model_cfg, "agent_pos_dim", 0) > 0 and "agent_pos" not in norms:
+        raise DataError(
+            "dataset has no agent_pos statistics but the model reads agent_pos (it would train on raw "
+            "pixel coordinates)",
+            source=srcs[0][0],
+            field="agent_pos",
+        )
     train_sources, val_sources, weights = [], [], []
     for path, weight, cache in srcs:
         eps = first if path == srcs[0][0] else open_dataset(path, "train")

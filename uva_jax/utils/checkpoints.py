@@ -254,6 +254,17 @@ def _steps_newest_first(directory: epath.Path) -> list[int]:
         mngr.close()
 
 
+def list_steps(path: str | os.PathLike) -> list[int]:
+    """The committed steps of a manager directory, ascending ([] if none; a step directory: its own
+    step, from its name)."""
+    path = epath.Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint path {path} does not exist")
+    if _is_step_dir(path):
+        return [int(path.name)] if path.name.isdigit() else []
+    return sorted(_steps_newest_first(path))
+
+
 def _first_good(path: str | os.PathLike, item: str, read: Any) -> Any:
     """``read(<step dir>/<item>)`` for a step directory, or for the newest readable step of a
     manager directory (unreadable steps are skipped with a warning)."""
