@@ -131,7 +131,7 @@ def get_config(arg: str | None = None):
         cfg.train.ema.update(power=0.75, inv_gamma=1.0, min_value=0.0, max_value=0.9999, update_after_step=0)
     if variant == "small":  # the batch and step budget of uva_pusht.py:small
         cfg.train.update(batch_size=32, num_steps=30_000, ckpt_every=1000, eval_every=5000)
-    else:
+    elif variant == "tiny":
         cfg.train.update(
             batch_size=8, num_steps=200, log_every=10, ckpt_every=50, val_every=50, val_batches=1, eval_episodes=4
         )
