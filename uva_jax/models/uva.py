@@ -113,6 +113,8 @@ class UVA:
         """The respaced sampling process of ``head`` ("video" | "action"), cached per step spec."""
         if (head, steps) not in self._sample_cache:
             hc = self.config.video_head if head == "video" else self.config.action_head
+            # respaced from the head's training schedule; the official action head always respaces
+            # from 1000 base steps (identical for every shipped config: train_steps = 1000)
             self._sample_cache[(head, steps)] = gd.make_diffusion(hc.train_steps, str(steps), hc.noise_schedule)
         return self._sample_cache[(head, steps)]
 
