@@ -91,15 +91,24 @@ def _scores(q, k, cols, n, n_pad, scale):
     return s
 
 
+def _program_stream(meta_ref, heads: int) -> Array:
+    """The mask stream of this program's (batch row, head): grid axes 1 and 2; meta = (seed, batch offset)."""
+    b, h = pl.program_id(1), pl.program_id(2)
+    bh = (b + meta_ref[1]).astype(jnp.uint32) * jnp.uint32(heads) + h.astype(jnp.uint32)
+    return _row_seed(meta_ref[0].astype(jnp.uint32), bh)
+
+
+def _inv_keep(threshold: int) -> float:
+    return 1.0 / (1.0 - threshold / 2**24) if threshold > 0 else 1.0
+
+
 def _fwd_kernel(meta_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, n, n_pad, bk, scale, threshold, heads):
-    i, b, h = pl.program_id(0), pl.program_id(1), pl.program_id(2)
+    i = pl.program_id(0)
     q = q_ref[...]
     bq, d = q.shape
     rows = i * bq + jnp.arange(bq)
     dropping = threshold > 0
-    if dropping:
-        bh = (b + meta_ref[1]).astype(jnp.uint32) * jnp.uint32(heads) + h.astype(jnp.uint32)
-        rs = _row_seed(meta_ref[0].astype(jnp.uint32), bh)
+    rs = _program_stream(meta_ref, heads) if dropping else None
 
     def body(j, carry):
         m, den, acc = carry
@@ -119,28 +128,26 @@ def _fwd_kernel(meta_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, n, n_pad, bk, 
 
     init = (jnp.full((bq,), -jnp.inf, jnp.float32), jnp.zeros((bq,), jnp.float32), jnp.zeros((bq, d), jnp.float32))
     m, den, acc = jax.lax.fori_loop(0, n_pad // bk, body, init)
-    inv = 1.0 / (1.0 - threshold / 2**24) if dropping else 1.0
+    inv = _inv_keep(threshold)
     o_ref[...] = (acc * (inv / den)[:, None]).astype(o_ref.dtype)
     lse_ref[...] = m + jnp.log(den)
 
 
-def _probs(q, k, lse, rows, cols, n, n_pad, scale):
+def _probs(q, k, lse, cols, n, n_pad, scale):
     return jnp.exp(_scores(q, k, cols, n, n_pad, scale) - lse[:, None])
 
 
 def _dkdv_kernel(
     meta_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *, n, n_pad, bq, scale, threshold, heads
 ):
-    j, b, h = pl.program_id(0), pl.program_id(1), pl.program_id(2)
+    j = pl.program_id(0)
     k = k_ref[...]
     v = v_ref[...]
     bk, d = k.shape
     cols = j * bk + jnp.arange(bk)
     dropping = threshold > 0
-    inv = 1.0 / (1.0 - threshold / 2**24) if dropping else 1.0
-    if dropping:
-        bh = (b + meta_ref[1]).astype(jnp.uint32) * jnp.uint32(heads) + h.astype(jnp.uint32)
-        rs = _row_seed(meta_ref[0].astype(jnp.uint32), bh)
+    inv = _inv_keep(threshold)
+    rs = _program_stream(meta_ref, heads) if dropping else None
 
     def body(i, carry):
         dk, dv = carry
@@ -150,7 +157,7 @@ def _dkdv_kernel(
         lse = lse_ref[pl.ds(start, bq)]
         delta = delta_ref[pl.ds(start, bq)]
         rows = start + jnp.arange(bq)
-        p = _probs(q, k, lse, rows, cols, n, n_pad, scale)
+        p = _probs(q, k, lse, cols, n, n_pad, scale)
         dpd = _dot(do, v, (1, 1))  # d(dropped probs)
         if dropping:
             keep = _keep(rs, rows, cols, n, threshold)
@@ -172,7 +179,7 @@ def _dkdv_kernel(
 def _dq_kernel(
     meta_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dq_ref, *, n, n_pad, bk, scale, threshold, heads
 ):
-    i, b, h = pl.program_id(0), pl.program_id(1), pl.program_id(2)
+    i = pl.program_id(0)
     q = q_ref[...]
     do = do_ref[...]
     lse = lse_ref[...]
@@ -180,17 +187,15 @@ def _dq_kernel(
     bq, d = q.shape
     rows = i * bq + jnp.arange(bq)
     dropping = threshold > 0
-    inv = 1.0 / (1.0 - threshold / 2**24) if dropping else 1.0
-    if dropping:
-        bh = (b + meta_ref[1]).astype(jnp.uint32) * jnp.uint32(heads) + h.astype(jnp.uint32)
-        rs = _row_seed(meta_ref[0].astype(jnp.uint32), bh)
+    inv = _inv_keep(threshold)
+    rs = _program_stream(meta_ref, heads) if dropping else None
 
     def body(j, dq):
         start = j * bk
         k = k_ref[pl.ds(start, bk), :]
         v = v_ref[pl.ds(start, bk), :]
         cols = start + jnp.arange(bk)
-        p = _probs(q, k, lse, rows, cols, n, n_pad, scale)
+        p = _probs(q, k, lse, cols, n, n_pad, scale)
         dp = _dot(do, v, (1, 1))
         if dropping:
             dp = jnp.where(_keep(rs, rows, cols, n, threshold), dp * inv, 0.0)
