@@ -4,6 +4,7 @@
 #
 #   bash benchmarks/device/suite.sh train_step    # issue 5: official PyTorch step + ours, same card
 #   bash benchmarks/device/suite.sh latency       # issue 6: official predict_action + our policy
+#   bash benchmarks/device/suite.sh attention     # issue 5: Pallas flash attention with dropout vs XLA / cuDNN
 #   env: T_OFFICIAL, T_OURS (s), CONFIGS, INPUTS, DISPATCH, DTYPES, EXTRA (more benchmark flags, e.g.
 #   "--variant model.trunk.attention=cudnn --profile /tmp/prof"; a profile trace under /tmp/prof* comes back);
 #   latency only: VARIANTS (e.g. "model.action_head.sample_precompute_mib=0 model.action_head.sample_unroll=0")
@@ -12,7 +13,7 @@
 # Needs (carried): .wheels from launch/fetch_device_wheels.sh; .official from
 # benchmarks/official/fetch_official.sh + fetch_wheels.sh (the official code, random weights).
 set -uo pipefail
-stage=${1:?stage: train_step|latency}
+stage=${1:?stage: train_step|latency|attention}
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.85}
@@ -46,6 +47,9 @@ case $stage in
       run variants ${T_VARIANTS:-120} python benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 1 \
         --no-streaming --no-video "${vflags[@]}" --json "$OUT/policy_latency_variants.json"
     fi
+    ;;
+  attention)  # our Pallas flash kernels (dropout inside) vs XLA / cuDNN at the paper trunk's shape
+    run attention ${T_ATTN:-120} python benchmarks/flash_attention.py --json "$OUT/flash_attention.json" ${EXTRA:-}
     ;;
   *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac
