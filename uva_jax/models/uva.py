@@ -220,7 +220,9 @@ class UVA:
         k_hist, k_fut, k_mask, k_mode, k_drop, k_text, k_loss = jax.random.split(key, 7)
         k_ratio = None
         if batch_key is not None:
-            _, _, k_ratio, k_mode, _, _, _ = jax.random.split(batch_key, 7)
+            _, _, k_ratio, k_mode_shared, _, _, _ = jax.random.split(batch_key, 7)
+            if not cfg.per_example_modes:  # per-example modes stay per micro-batch row
+                k_mode = k_mode_shared
         history = self._tokens(params, batch, "history", k_hist)
         future = self._tokens(params, batch, "future", k_fut)
         b = future.shape[0]
