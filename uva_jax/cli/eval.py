@@ -104,7 +104,9 @@ def _policy_over_checkpoints(args, pol, backend, init, seeds, goals, rc, out: Pa
     target = pol.model.abstract_params()
     rows = []
     for step in steps:
-        params = checkpoints.restore_params(Path(args.checkpoint) / str(step), target=target)
+        root = Path(args.checkpoint)
+        step_dir = root if root.name == str(step) and not (root / str(step)).exists() else root / str(step)
+        params = checkpoints.restore_params(step_dir, target=target)
         pol.params = jax.device_put(params, pol.device)
         res = evaluate(
             backend, pol.runner_policy(), None, init, jax.random.key(args.seed), seeds=seeds, goals=goals, config=rc
