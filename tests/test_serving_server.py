@@ -155,7 +155,14 @@ def test_codec_scalars_plain_values_and_wire_format():
 
 
 @pytest.mark.parametrize(
-    "value", [np.array([object()], dtype=object), np.array([1 + 2j]), np.zeros(2, "V4"), np.complex64(1j)]
+    "value",
+    [
+        np.array([object()], dtype=object),
+        np.array([1 + 2j]),
+        np.zeros(2, "V4"),
+        np.complex64(1j),
+        np.array(["ab", "c"], dtype=np.dtypes.StringDType()),  # its buffer holds pointers
+    ],
 )
 def test_codec_refuses_object_void_complex(value):
     with pytest.raises(ValueError, match="unsupported dtype"):
@@ -329,7 +336,7 @@ def _malformed_frames(rng: np.random.Generator) -> list[tuple[bytes | str, str]]
 
 def test_fuzz_malformed_frames_do_not_disturb_other_clients(serve):
     policy = FakePolicy()
-    srv = serve(policy, max_frame_bytes=2**20)
+    srv = serve(policy, max_frame_bytes=2**20, text_errors=False)  # msgpack error maps (the default is text)
     stop = threading.Event()
     good_replies, errors = [0], []
 
@@ -433,7 +440,8 @@ def test_client_timeout_drops_the_connection_and_recovers(serve):
 
 
 def test_text_error_frames(serve):
-    srv = serve(FakePolicy(), text_errors=True)
+    """The default error reply is a text frame "Kind: message" (openpi's stock client raises on it)."""
+    srv = serve(FakePolicy())
     with _raw(srv) as ws:
         ws.recv(timeout=5)
         ws.send(msgpack_numpy.packb({"image": np.zeros((H, W, 3), np.uint8)}))

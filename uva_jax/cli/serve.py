@@ -33,14 +33,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-batch", type=int, default=16, help="most requests per inference call (default 16)")
     p.add_argument("--max-wait-ms", type=float, default=5.0, help="how long a request waits for a batch (default 5)")
     p.add_argument(
-        "--max-frame-mb", type=float, default=DEFAULT_MAX_FRAME_BYTES / 2**20, help="largest request in MiB (64)"
+        "--max-frame-mb",
+        type=float,
+        default=DEFAULT_MAX_FRAME_BYTES / 2**20,
+        help="largest request in MiB (64; 0 = no limit, as openpi's server)",
     )
     p.add_argument("--no-pad", action="store_true", help="do not pad batches to powers of two")
     p.add_argument("--warmup", action="store_true", help="run (compile) every padded batch size before listening")
     p.add_argument("--seed", type=int, default=None, help="base seed (batch k uses seed+k); default: random")
     p.add_argument(
-        "--text-errors", action="store_true", help="send errors as text frames (openpi's stock client raises on them)"
+        "--msgpack-errors",
+        action="store_true",
+        help="send errors as msgpack {error, error_type} maps instead of text frames (openpi's client raises on text)",
     )
+    p.add_argument("--text-errors", action="store_true", help=argparse.SUPPRESS)  # the default since 2026-12-18
     p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key KEY' from clients")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     return p
@@ -103,12 +109,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         metadata=metadata,
         max_batch=args.max_batch,
         max_wait_ms=args.max_wait_ms,
-        max_frame_bytes=int(args.max_frame_mb * 2**20),
+        max_frame_bytes=int(args.max_frame_mb * 2**20) if args.max_frame_mb > 0 else None,
         batch_sizes=None if args.no_pad else power_of_two_sizes(args.max_batch),
         api_key=args.api_key,
         seed=args.seed,
         input_spec=spec,
-        text_errors=args.text_errors,
+        text_errors=not args.msgpack_errors,
     )
     if args.warmup:
         server.warmup(example=_example_from_metadata(metadata, server.input_spec))

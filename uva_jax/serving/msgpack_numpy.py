@@ -34,7 +34,9 @@ __all__ = [
     "unpackb",
 ]
 
-UNSUPPORTED_DTYPE_KINDS = frozenset("OVc")  # object, void/structured (incl. bfloat16), complex
+# object, void/structured (incl. bfloat16), complex, numpy 2's variable-width StringDType (its buffer
+# holds pointers, not the strings)
+UNSUPPORTED_DTYPE_KINDS = frozenset("OVcT")
 _ND = b"__ndarray__"
 _NG = b"__npgeneric__"
 

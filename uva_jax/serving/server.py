@@ -16,9 +16,9 @@ Differences from openpi:
   has a request queued) and runs one ``policy.infer_batch`` call in a
   worker thread, so the event loop never blocks on inference; each reply goes back to its own client;
 * an invalid request (text frame, malformed msgpack, not a map, missing key, wrong shape/dtype, NaN/inf, object
-  dtype, ...) or a failed inference gets an **error reply** -- a packed ``{"error": message, "error_type": kind}`` map
-  -- and the connection stays open (openpi sends a traceback text frame and closes; ``text_errors=True`` sends the
-  error as a text frame ``"ErrorType: message"`` instead, which openpi's stock client raises on). A frame over
+  dtype, ...) or a failed inference gets an **error reply** -- a text frame ``"ErrorType: message"``, which
+  openpi's stock client raises on (``text_errors=False``: a packed ``{"error": message, "error_type": kind}`` map
+  instead) -- and the connection stays open (openpi's server sends a traceback text frame and closes). A frame over
   ``max_frame_bytes`` is refused by websockets itself, which closes that connection with code 1009 and a reason
   naming the sizes; other clients are unaffected;
 * a policy may publish ``input_spec`` (name -> (shape without batch, dtype)); requests are then checked against it,
@@ -241,9 +241,9 @@ class PolicyServer:
         input_spec: overrides ``policy.input_spec``: name -> (shape without batch, dtype) or an object with
             ``.shape``/``.dtype``; ``None`` entries in a shape match any size. Without a spec, any dict of arrays
             (numbers, strings) is accepted and batched by shape signature; the policy's own checks then apply.
-        text_errors: send error replies as a text frame ``"ErrorType: message"`` instead of a msgpack
-            ``{"error", "error_type"}`` map (the connection stays open either way). openpi's stock client raises on a
-            text frame, but would hand the map back as if it were an action dict.
+        text_errors: send error replies as a text frame ``"ErrorType: message"`` (default; openpi's stock client
+            raises on a text frame) or, when False, as a msgpack ``{"error", "error_type"}`` map (openpi's client
+            would hand that back as if it were an action dict). The connection stays open either way.
     """
 
     def __init__(
@@ -260,7 +260,7 @@ class PolicyServer:
         api_key: str | None = None,
         seed: int | None = None,
         input_spec: Mapping[str, Any] | None = None,
-        text_errors: bool = False,
+        text_errors: bool = True,
     ) -> None:
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
