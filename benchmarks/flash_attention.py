@@ -14,9 +14,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -24,18 +22,9 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.policy_latency import _timed  # noqa: E402
 from uva_jax.models import flash_attention as fa  # noqa: E402
 from uva_jax.models.layers import _dropout_attention  # noqa: E402
-
-
-def _time(fn, args, reps: int) -> float:
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
 
 
 def main() -> int:
@@ -94,7 +83,7 @@ def main() -> int:
     print(f"{'fwd+bwd':<56}{'median ms':>11}{'TFLOP/s':>9}")
     for name, attn in variants.items():
         try:
-            ms = _time(loss_of(attn), (q, k, v), a.reps)
+            ms = _timed(loss_of(attn), (q, k, v), a.reps)["median_ms"]
             rows.append({"name": name, "ms": ms})
             print(f"{name:<56}{ms:>11.2f}{flops / ms / 1e9:>9.1f}")
         except Exception as e:
