@@ -106,10 +106,7 @@ def test_trunk_pallas_attention_in_training():
     key (equal to the XLA definition with the same key), eval is unchanged, and one loss + grads
     on a (2, 4) mesh with the batch sharded equal one device's."""
     import dataclasses
-    import sys
-    from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).parent))
     from conftest import make_batch, tiny_model_config
 
     from uva_jax.models.uva import UVA

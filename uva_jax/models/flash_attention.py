@@ -239,20 +239,32 @@ def _row_full_spec(n: int) -> pl.BlockSpec:
 _META = pl.BlockSpec((2,), lambda i, b, h: (0,))
 
 
+def _call(kernel, grid, in_specs, out_specs, out_shape, name: str):
+    """One of the three kernels on this backend (Triton on GPUs, the interpreter elsewhere)."""
+    return pl.pallas_call(
+        kernel,
+        grid=grid,
+        in_specs=in_specs,
+        out_specs=out_specs,
+        out_shape=out_shape,
+        interpret=_interpret(),
+        name=name,
+        **_compiler_params(4, 2),
+    )
+
+
 def _fwd(meta, q, k, v, *, n, threshold, bq, bk):
     b, n_pad, h, d = q.shape
     kern = functools.partial(
         _fwd_kernel, n=n, n_pad=n_pad, bk=bk, scale=1.0 / math.sqrt(d), threshold=threshold, heads=h
     )
-    return pl.pallas_call(
+    return _call(
         kern,
-        grid=(n_pad // bq, b, h),
-        in_specs=[_META, _seq_spec(bq, d), _full_spec(n_pad, d), _full_spec(n_pad, d)],
-        out_specs=[_seq_spec(bq, d), _row_spec(bq)],
-        out_shape=[jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((b, h, n_pad), jnp.float32)],
-        interpret=_interpret(),
-        name="uva_flash_attention_fwd",
-        **_compiler_params(4, 2),
+        (n_pad // bq, b, h),
+        [_META, _seq_spec(bq, d), _full_spec(n_pad, d), _full_spec(n_pad, d)],
+        [_seq_spec(bq, d), _row_spec(bq)],
+        [jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((b, h, n_pad), jnp.float32)],
+        "uva_flash_attention_fwd",
     )(meta, q, k, v)
 
 
@@ -260,10 +272,10 @@ def _bwd(meta, q, k, v, o, lse, do, *, n, threshold, bq, bk):
     b, n_pad, h, d = q.shape
     delta = jnp.einsum("bnhd,bnhd->bhn", o.astype(jnp.float32), do.astype(jnp.float32))
     common = dict(n=n, n_pad=n_pad, scale=1.0 / math.sqrt(d), threshold=threshold, heads=h)
-    dk, dv = pl.pallas_call(
+    dk, dv = _call(
         functools.partial(_dkdv_kernel, bq=bq, **common),
-        grid=(n_pad // bk, b, h),
-        in_specs=[
+        (n_pad // bk, b, h),
+        [
             _META,
             _full_spec(n_pad, d),
             _seq_spec(bk, d),
@@ -272,16 +284,14 @@ def _bwd(meta, q, k, v, o, lse, do, *, n, threshold, bq, bk):
             _row_full_spec(n_pad),
             _row_full_spec(n_pad),
         ],
-        out_specs=[_seq_spec(bk, d), _seq_spec(bk, d)],
-        out_shape=[jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)],
-        interpret=_interpret(),
-        name="uva_flash_attention_dkdv",
-        **_compiler_params(4, 2),
+        [_seq_spec(bk, d), _seq_spec(bk, d)],
+        [jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)],
+        "uva_flash_attention_dkdv",
     )(meta, q, k, v, do, lse, delta)
-    dq = pl.pallas_call(
+    dq = _call(
         functools.partial(_dq_kernel, bk=bk, **common),
-        grid=(n_pad // bq, b, h),
-        in_specs=[
+        (n_pad // bq, b, h),
+        [
             _META,
             _seq_spec(bq, d),
             _full_spec(n_pad, d),
@@ -290,11 +300,9 @@ def _bwd(meta, q, k, v, o, lse, do, *, n, threshold, bq, bk):
             _row_spec(bq),
             _row_spec(bq),
         ],
-        out_specs=_seq_spec(bq, d),
-        out_shape=jax.ShapeDtypeStruct(q.shape, q.dtype),
-        interpret=_interpret(),
-        name="uva_flash_attention_dq",
-        **_compiler_params(4, 2),
+        _seq_spec(bq, d),
+        jax.ShapeDtypeStruct(q.shape, q.dtype),
+        "uva_flash_attention_dq",
     )(meta, q, k, v, do, lse, delta)
     return dq, dk, dv
 
