@@ -206,7 +206,7 @@ def test_attention_kernel_choice():
     only where no attention dropout applies; XLA elsewhere (same math)."""
     import jax.numpy as jnp
 
-    from uva_jax.models.layers import use_flash_attention
+    from uva_jax.models.layers import attention_kernel, use_flash_attention
 
     on_gpu = jax.default_backend() == "gpu"
     assert not use_flash_attention("xla", jnp.bfloat16, False)
@@ -214,6 +214,10 @@ def test_attention_kernel_choice():
     assert not use_flash_attention("cudnn", jnp.float32, False)  # cuDNN has no fp32 flash kernel
     assert use_flash_attention("auto", jnp.bfloat16, False) == on_gpu
     assert use_flash_attention("cudnn", jnp.bfloat16, True) == on_gpu
+    assert attention_kernel("pallas", jnp.float32, True) == "pallas"  # any backend, any dtype
+    assert attention_kernel("pallas", jnp.bfloat16, False) == ("cudnn" if on_gpu else "xla")  # eval
+    assert attention_kernel("auto", jnp.bfloat16, True) == "xla_dropout"
+    assert attention_kernel("xla", jnp.float32, False) == "xla"
     from uva_jax.config import uva_config_from_dict
 
     with pytest.raises(ValueError, match="trunk.attention"):

@@ -75,13 +75,21 @@ def gelu_exact(x: Array) -> Array:
     return jax.nn.gelu(x, approximate=False)
 
 
+def attention_kernel(mode: str, dtype: Any, dropping: bool) -> str:
+    """Which kernel an attention call runs, decided at trace time: "pallas" (our flash kernels,
+    dropout inside), "cudnn" (JAX's cuDNN flash kernel, no dropout), "xla_dropout" (XLA with the
+    probability dropout, rematerialised) or "xla"."""
+    if mode == "pallas" and dropping:
+        return "pallas"
+    flash_ok = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+    if mode != "xla" and not (mode == "auto" and dropping) and flash_ok and jax.default_backend() == "gpu":
+        return "cudnn"
+    return "xla_dropout" if dropping else "xla"
+
+
 def use_flash_attention(mode: str, dtype: Any, dropping: bool) -> bool:
     """Whether an attention call runs JAX's cuDNN flash kernel (decided at trace time)."""
-    if mode == "xla" or (mode == "auto" and dropping):
-        return False
-    if jnp.dtype(dtype) not in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
-        return False
-    return jax.default_backend() == "gpu"
+    return attention_kernel(mode, dtype, dropping) == "cudnn"
 
 
 def _dropout_attention(q: Array, k: Array, v: Array, key: Array, *, rate: float) -> Array:
@@ -119,16 +127,17 @@ class Attention(nnx.Module):
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         k_attn, k_proj = split_or_none(key, 2)
         dropping = k_attn is not None and self.attn_drop > 0.0
-        if self.attention == "pallas" and dropping:
+        kernel = attention_kernel(self.attention, q.dtype, dropping)
+        if kernel == "pallas":
             # our Pallas flash kernels with the dropout inside (official semantics, keyed masks)
             from uva_jax.models.flash_attention import flash_attention
 
             out = flash_attention(q, k, v, k_attn, rate=self.attn_drop)
-        elif use_flash_attention(self.attention, q.dtype, dropping):
+        elif kernel == "cudnn":
             # cuDNN fused (flash) attention; with attention="cudnn" in training the
             # attention-probability dropout is not applied (JAX's cuDNN kernel has no keyed dropout)
             out = jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
-        elif dropping:
+        elif kernel == "xla_dropout":
             # Training: dropout on the attention probabilities (timm semantics). Rematerialised:
             # only q, k, v are kept for the backward pass, not the (B, heads, N, N) logits,
             # probabilities and dropout mask (the paper model at B=32 would need ~4 GiB of those per
