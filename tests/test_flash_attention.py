@@ -159,3 +159,26 @@ def test_trunk_pallas_attention_in_training():
     np.testing.assert_allclose(float(v8), float(v1), rtol=1e-5)
     for a, b in zip(jax.tree.leaves(g8), jax.tree.leaves(g1), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("n", [1024, 300])
+def test_kernels_lower_to_triton_for_cuda(monkeypatch, n):
+    """On a CPU-only machine: the forward and both backward kernels lower to Triton IR for the cuda
+    platform (the paper trunk's shape, bf16, padded and unpadded lengths), as they would on a GPU.
+    Triton's own compilation to PTX happens on the GPU and is not covered here."""
+    from jax._src.pallas.triton import pallas_call_registration as reg
+
+    # the lowering asks for the local GPU's compute capability; pretend an H100 (9.0)
+    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info", lambda *a, **k: type("G", (), {"compute_capability": 90}))
+    monkeypatch.setattr(fa, "_interpret", lambda: False)
+    shape = jax.ShapeDtypeStruct((2, n, 12, 64), jnp.bfloat16)
+    key = jax.ShapeDtypeStruct((), jax.random.key(0).dtype)
+
+    def fwd(q, k, v, key):
+        return fa.flash_attention(q, k, v, key, rate=0.1)
+
+    grad = jax.grad(lambda *a: fwd(*a).astype(jnp.float32).sum(), argnums=(0, 1, 2))
+    ok = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    for fn, calls in ((fwd, 1), (grad, 3)):
+        text = jax.export.export(jax.jit(fn), platforms=["cuda"], disabled_checks=ok)(shape, shape, shape, key)
+        assert text.mlir_module().count("__gpu$xla.gpu.triton") == calls
