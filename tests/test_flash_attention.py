@@ -161,6 +161,7 @@ def test_trunk_pallas_attention_in_training():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.filterwarnings("ignore:The Pallas Triton backend is deprecated:DeprecationWarning")
 @pytest.mark.parametrize("n", [1024, 300])
 def test_kernels_lower_to_triton_for_cuda(monkeypatch, n):
     """On a CPU-only machine: the forward and both backward kernels lower to Triton IR for the cuda
@@ -182,3 +183,34 @@ def test_kernels_lower_to_triton_for_cuda(monkeypatch, n):
     for fn, calls in ((fwd, 1), (grad, 3)):
         text = jax.export.export(jax.jit(fn), platforms=["cuda"], disabled_checks=ok)(shape, shape, shape, key)
         assert text.mlir_module().count("__gpu$xla.gpu.triton") == calls
+
+
+@pytest.mark.filterwarnings("ignore:The Pallas Triton backend is deprecated:DeprecationWarning")
+@pytest.mark.parametrize("variant", ["small", "paper"])
+def test_uva_loss_and_grads_lower_to_triton_for_cuda(monkeypatch, variant):
+    """The `small` and `paper` UVA's loss + grads with ``trunk.attention=pallas`` (bf16) lower for cuda on this
+    CPU with three Triton kernels (forward, dK/dV, dQ) per trunk block."""
+    from conftest import ROOT, make_batch
+    from jax._src.pallas.triton import pallas_call_registration as reg
+
+    from uva_jax.configs_io import apply_override, load_config, model_config
+    from uva_jax.models.uva import UVA
+
+    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info", lambda *a, **k: type("G", (), {"compute_capability": 90}))
+    monkeypatch.setattr(fa, "_interpret", lambda: False)
+    cfg = load_config(str(ROOT / f"configs/uva_pusht.py:{variant}"))
+    apply_override(cfg, "model.trunk.attention=pallas")
+    apply_override(cfg, "model.compute_dtype=bfloat16")
+    m = model_config(cfg)
+    model = UVA(m)
+    params = jax.eval_shape(model.init, jax.random.key(0))
+    batch = jax.eval_shape(lambda k: make_batch(m, k, batch=4, frames=False), jax.random.key(1))
+    key = jax.ShapeDtypeStruct((), jax.random.key(0).dtype)
+
+    def loss_and_grads(p, b, k):
+        return jax.value_and_grad(lambda p: model.compute_loss(p, b, k, mode="policy_planner")[0])(p)
+
+    ok = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    exp = jax.export.export(jax.jit(loss_and_grads), platforms=["cuda"], disabled_checks=ok)(params, batch, key)
+    blocks = m.trunk.encoder_depth + m.trunk.decoder_depth
+    assert exp.mlir_module().count("__gpu$xla.gpu.triton") == 3 * blocks
