@@ -161,17 +161,24 @@ def test_trunk_pallas_attention_in_training():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
+@pytest.fixture
+def export_for_cuda(monkeypatch):
+    """``jax.export`` for the cuda platform on this CPU with the kernels compiled (not interpreted);
+    the lowering asks for the local GPU's compute capability, so pretend an H100 (9.0)."""
+    from jax._src.pallas.triton import pallas_call_registration as reg
+
+    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info", lambda *a, **k: type("G", (), {"compute_capability": 90}))
+    monkeypatch.setattr(fa, "_interpret", lambda: False)
+    ok = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    return lambda fn, *args: jax.export.export(jax.jit(fn), platforms=["cuda"], disabled_checks=ok)(*args)
+
+
 @pytest.mark.filterwarnings("ignore:The Pallas Triton backend is deprecated:DeprecationWarning")
 @pytest.mark.parametrize("n", [1024, 300])
-def test_kernels_lower_to_triton_for_cuda(monkeypatch, n):
+def test_kernels_lower_to_triton_for_cuda(export_for_cuda, n):
     """On a CPU-only machine: the forward and both backward kernels lower to Triton IR for the cuda
     platform (the paper trunk's shape, bf16, padded and unpadded lengths), as they would on a GPU.
     Triton's own compilation to PTX happens on the GPU and is not covered here."""
-    from jax._src.pallas.triton import pallas_call_registration as reg
-
-    # the lowering asks for the local GPU's compute capability; pretend an H100 (9.0)
-    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info", lambda *a, **k: type("G", (), {"compute_capability": 90}))
-    monkeypatch.setattr(fa, "_interpret", lambda: False)
     shape = jax.ShapeDtypeStruct((2, n, 12, 64), jnp.bfloat16)
     key = jax.ShapeDtypeStruct((), jax.random.key(0).dtype)
 
@@ -179,25 +186,21 @@ def test_kernels_lower_to_triton_for_cuda(monkeypatch, n):
         return fa.flash_attention(q, k, v, key, rate=0.1)
 
     grad = jax.grad(lambda *a: fwd(*a).astype(jnp.float32).sum(), argnums=(0, 1, 2))
-    ok = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
     for fn, calls in ((fwd, 1), (grad, 3)):
-        text = jax.export.export(jax.jit(fn), platforms=["cuda"], disabled_checks=ok)(shape, shape, shape, key)
+        text = export_for_cuda(fn, shape, shape, shape, key)
         assert text.mlir_module().count("__gpu$xla.gpu.triton") == calls
 
 
 @pytest.mark.filterwarnings("ignore:The Pallas Triton backend is deprecated:DeprecationWarning")
 @pytest.mark.parametrize("variant", ["small", "paper"])
-def test_uva_loss_and_grads_lower_to_triton_for_cuda(monkeypatch, variant):
+def test_uva_loss_and_grads_lower_to_triton_for_cuda(export_for_cuda, variant):
     """The `small` and `paper` UVA's loss + grads with ``trunk.attention=pallas`` (bf16) lower for cuda on this
     CPU with three Triton kernels (forward, dK/dV, dQ) per trunk block."""
     from conftest import ROOT, make_batch
-    from jax._src.pallas.triton import pallas_call_registration as reg
 
     from uva_jax.configs_io import apply_override, load_config, model_config
     from uva_jax.models.uva import UVA
 
-    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info", lambda *a, **k: type("G", (), {"compute_capability": 90}))
-    monkeypatch.setattr(fa, "_interpret", lambda: False)
     cfg = load_config(str(ROOT / f"configs/uva_pusht.py:{variant}"))
     apply_override(cfg, "model.trunk.attention=pallas")
     apply_override(cfg, "model.compute_dtype=bfloat16")
@@ -210,7 +213,6 @@ def test_uva_loss_and_grads_lower_to_triton_for_cuda(monkeypatch, variant):
     def loss_and_grads(p, b, k):
         return jax.value_and_grad(lambda p: model.compute_loss(p, b, k, mode="policy_planner")[0])(p)
 
-    ok = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
-    exp = jax.export.export(jax.jit(loss_and_grads), platforms=["cuda"], disabled_checks=ok)(params, batch, key)
+    exp = export_for_cuda(loss_and_grads, params, batch, key)
     blocks = m.trunk.encoder_depth + m.trunk.decoder_depth
     assert exp.mlir_module().count("__gpu$xla.gpu.triton") == 3 * blocks
