@@ -50,6 +50,7 @@ from uva_jax.serving.policy import (  # noqa: E402
     enable_compilation_cache,
     window_from_config,
 )
+from uva_jax.training.metrics import peak_flops, roofline_ms  # noqa: E402
 
 DTYPES = {"fp32": "float32", "bf16": "bfloat16"}
 
@@ -165,18 +166,64 @@ def breakdown(model: UVA, params, b: int, steps_list: list[int], reps: int) -> l
         x = jnp.zeros((c.shape[0], net.in_channels), jnp.float32)
         return model._head_fn(net, c)(x, jnp.zeros((c.shape[0],), jnp.int32))
 
+    head_j = jax.jit(one_eval)
+    vae = params["vae"]
+    weights = {  # the params each part reads, in its compute dtype
+        "vae_encode": ({"encoder": vae["encoder"], "quant_conv": vae["quant_conv"]}, cfg.vae_dtype),
+        "trunk": (params["trunk"], cfg.compute_dtype),
+        "action_agg": (params["action_head"]["agg"], cfg.compute_dtype),
+        "head_eval_x1": (params["action_head"]["net"], cfg.compute_dtype),
+    }
     rows = [
-        {"part": "vae_encode", **_timed(encode, (params, frames, key), reps)},
-        {"part": "trunk", **_timed(trunk_j, (params, hist), reps)},
-        {"part": "action_agg", **_timed(agg, (params, z), reps)},
-        {"part": "head_eval_x1", **_timed(jax.jit(one_eval), (params, cond), reps)},
+        {"part": "vae_encode", **_timed(encode, (params, frames, key), reps), **_cost(encode, (params, frames, key))},
+        {"part": "trunk", **_timed(trunk_j, (params, hist), reps), **_cost(trunk_j, (params, hist))},
+        {"part": "action_agg", **_timed(agg, (params, z), reps), **_cost(agg, (params, z))},
+        {"part": "head_eval_x1", **_timed(head_j, (params, cond), reps), **_cost(head_j, (params, cond))},
     ]
+    for r in rows:
+        tree, dt = weights[r["part"]]
+        r["weight_mib"] = _nbytes(tree, dt) / 2**20
+    head = rows[-1]
     for n in steps_list:
         loop = jax.jit(
             lambda p, zz, k, n=n: model._actions_from_z(model._net(p), zz, None, k, n, None)  # noqa: B023
         )
-        rows.append({"part": f"action_loop_{n}", **_timed(loop, (params, z, key), reps)})
+        # XLA's cost analysis counts a loop body once: the loop's work is n denoiser evaluations
+        # (weights read once: the head fits in an H100's 50 MiB L2 in bf16; see weight_mib)
+        cost = {"gflop": n * head["gflop"], "weight_mib": head["weight_mib"]}
+        rows.append({"part": f"action_loop_{n}", **_timed(loop, (params, z, key), reps), **cost})
     return rows
+
+
+def _cost(fn, args) -> dict:
+    """GFLOPs of a jitted function from XLA's cost analysis of its lowered (unoptimised) HLO."""
+    try:
+        cost = fn.lower(*args).cost_analysis()
+        if isinstance(cost, list | tuple):
+            cost = cost[0]
+        return {"gflop": float(cost.get("flops", 0.0)) / 1e9}
+    except Exception:  # noqa: BLE001 - a backend without cost analysis
+        return {"gflop": float("nan")}
+
+
+def _nbytes(tree, dtype) -> int:
+    import jax.numpy as jnp
+
+    item = jnp.dtype(dtype).itemsize
+    return sum(
+        int(np.prod(x.shape)) * (item if jnp.issubdtype(x.dtype, jnp.floating) else x.dtype.itemsize)
+        for x in jax.tree.leaves(tree)
+    )
+
+
+def add_floors(rows: list[dict], card: str) -> None:
+    """Each part row's roofline floor on ``card`` (``floor_ms``: FLOPs at the dense bf16 peak or
+    its weights read once from HBM, whichever is longer; launch latency and activations not in it)."""
+    for r in rows:
+        if "gflop" in r and "weight_mib" in r:
+            f = roofline_ms(r["gflop"] * 1e9, r["weight_mib"] * 2**20, card)
+            if f is not None:
+                r["floor_ms"], r["floor_card"] = f, card
 
 
 def csv(text: str, cast=str) -> list:
@@ -200,6 +247,11 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     p.add_argument("--profile", default=None, help="write a jax.profiler trace of a few policy calls here")
     p.add_argument("--breakdown", action="store_true", help="time the parts of a B=1 policy call separately")
+    p.add_argument(
+        "--floor-card",
+        default=None,
+        help="card for the breakdown's roofline floors (default: this device if known, else H100)",
+    )
     p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
     p.add_argument(
         "--variant",
@@ -270,7 +322,9 @@ def main(argv=None) -> int:
                     dump()
                 del pol
             if args.breakdown:
-                for r in breakdown(model, params, 1, csv(args.steps, int), args.reps):
+                parts = breakdown(model, params, 1, csv(args.steps, int), args.reps)
+                add_floors(parts, args.floor_card or (kind if peak_flops(dev) else "H100"))
+                for r in parts:
                     rows.append({**common, "what": "part:" + r.pop("part"), "batch": 1, "steps": "", **r})
                     print(f"  {rows[-1]}", file=sys.stderr)
                 dump()
@@ -301,6 +355,15 @@ def main(argv=None) -> int:
             f"{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['min_ms']:>9.2f}{r.get('compile_s', 0.0):>11.1f}"
             f"{r.get('encoded_frames', ''):>7}  {r.get('overrides', '-')}"
         )
+    parts = [r for r in rows if "floor_ms" in r]
+    if parts:
+        print(f"\nroofline floors of the B=1 parts on {parts[0]['floor_card']} (not launch latency, not activations):")
+        print(f"{'config':<7}{'dtype':<6}{'part':<19}{'GFLOP':>9}{'weights MiB':>13}{'floor ms':>10}{'measured':>10}")
+        for r in parts:
+            print(
+                f"{r['config']:<7}{r['dtype']:<6}{r['what'][5:]:<19}{r['gflop']:>9.2f}{r['weight_mib']:>13.1f}"
+                f"{r['floor_ms']:>10.3f}{r['median_ms']:>10.2f}"
+            )
     dump()
     return 0
 

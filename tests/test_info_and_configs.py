@@ -279,3 +279,14 @@ def test_model_flops_closed_form():
     assert f == 2 * model_flops(m, 16)
     assert 32 * per_sample < f < 32 * per_sample * 1.2  # the heads add ~15 %
     assert abs(f / 1e12 - 48.45) < 0.05
+
+
+def test_roofline_floor_by_card():
+    """training.metrics.roofline_ms: the slower of the FLOP and HBM bounds, per device kind."""
+    from uva_jax.training.metrics import peak_flops, peak_hbm_bandwidth, roofline_ms
+
+    assert peak_flops("NVIDIA H100 80GB HBM3") == 989e12 and peak_hbm_bandwidth("NVIDIA H200") == 4.8e12
+    assert roofline_ms(989e9, 0.0, "NVIDIA H100 80GB HBM3") == pytest.approx(1.0)  # compute bound
+    assert roofline_ms(1e9, 3.35e9, "H100") == pytest.approx(1.0)  # memory bound
+    assert roofline_ms(1e9, 4.8e9, "NVIDIA H200") == pytest.approx(1.0)
+    assert roofline_ms(1.0, 1.0, "cpu") is None and peak_flops("cpu") is None

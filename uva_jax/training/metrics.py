@@ -26,12 +26,44 @@ PEAK_FLOPS = {
 }
 
 
-def peak_flops(device: Any | None = None) -> float | None:
-    kind = getattr(device or jax.devices()[0], "device_kind", "")
-    for name, flops in PEAK_FLOPS.items():
+# HBM bandwidth per chip, bytes/s (SXM parts)
+PEAK_HBM = {
+    "H100": 3.35e12,
+    "H200": 4.8e12,
+    "A100": 2.04e12,
+    "TPU v4": 1.2e12,
+    "TPU v5 lite": 0.82e12,
+    "TPU v5p": 2.76e12,
+    "TPU v6 lite": 1.64e12,
+}
+
+
+def _by_kind(table: dict[str, float], device: Any | None) -> float | None:
+    kind = device if isinstance(device, str) else getattr(device or jax.devices()[0], "device_kind", "")
+    for name, value in table.items():
         if name.lower() in kind.lower():
-            return flops
+            return value
     return None
+
+
+def peak_flops(device: Any | None = None) -> float | None:
+    """Dense bf16 peak FLOP/s of ``device`` (a jax device or a device-kind string; default: the
+    first local device); None for unknown kinds."""
+    return _by_kind(PEAK_FLOPS, device)
+
+
+def peak_hbm_bandwidth(device: Any | None = None) -> float | None:
+    """HBM bytes/s of ``device`` (as :func:`peak_flops`); None for unknown kinds."""
+    return _by_kind(PEAK_HBM, device)
+
+
+def roofline_ms(flops: float, nbytes: float, device: Any | None = None) -> float | None:
+    """The roofline floor of a program in ms: ``max(flops / peak FLOP/s, bytes / HBM bytes/s)``
+    on ``device``; None for unknown kinds. Kernel-launch latency is not in it."""
+    f, b = peak_flops(device), peak_hbm_bandwidth(device)
+    if f is None or b is None:
+        return None
+    return 1e3 * max(flops / f, nbytes / b)
 
 
 def step_flops(compiled: Any) -> float | None:
