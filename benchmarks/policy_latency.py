@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import os
 import statistics
 import sys
 import time
@@ -269,12 +270,12 @@ def main(argv=None) -> int:
     device = dev.platform if kind in ("", dev.platform) else f"{dev.platform} {kind}"
     rows: list[dict] = []
     rng = np.random.default_rng(0)
+    xla_flags = os.environ.get("XLA_FLAGS", "").strip()
 
     def dump() -> None:  # after every row, so a run cut off at its time limit keeps what it measured
         if args.json:
-            Path(args.json).write_text(
-                json.dumps({"device": device, "jax": jax.__version__, "reps": args.reps, "rows": rows}, indent=1)
-            )
+            head = {"device": device, "jax": jax.__version__, "xla_flags": xla_flags, "reps": args.reps}
+            Path(args.json).write_text(json.dumps({**head, "rows": rows}, indent=1))
 
     profiled = False
     overrides = [[kv for kv in v.split(",") if kv] for v in (args.variant or [""])]
@@ -347,6 +348,8 @@ def main(argv=None) -> int:
                     dump()
 
     print(f"device: {device} | jax {jax.__version__} | reps {args.reps} | random weights")
+    if xla_flags:
+        print(f"XLA_FLAGS: {xla_flags}")
     head = f"{'config':<7}{'dtype':<6}{'what':<19}{'B':>4}{'steps':>7}{'iters':>6}"
     print(head + f"{'median ms':>11}{'p90 ms':>9}{'min ms':>9}{'compile s':>11}{'new fr':>7}  overrides")
     for r in rows:

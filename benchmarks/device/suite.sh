@@ -8,7 +8,9 @@
 #   env: T_OFFICIAL, T_OURS (s), CONFIGS, INPUTS, DISPATCH, DTYPES, EXTRA (more benchmark flags, e.g.
 #   "--variant model.trunk.attention=cudnn --profile /tmp/prof"; a profile trace under /tmp/prof* comes back);
 #   latency only: VARIANTS (e.g. "model.action_head.sample_precompute_mib=0 model.action_head.sample_unroll=0")
-#   adds B=1 rows of the paper config for each override set beside the default, T_VARIANTS seconds (120)
+#   adds B=1 rows of the paper config for each override set beside the default, T_VARIANTS seconds (120);
+#   XLA_VARIANT (e.g. "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL
+#   --xla_gpu_graph_min_graph_size=1") reruns the paper bf16 B=1 policy rows with these XLA flags, T_XLA seconds
 #
 # Needs (carried): .wheels from launch/fetch_device_wheels.sh; .official from
 # benchmarks/official/fetch_official.sh + fetch_wheels.sh (the official code, random weights).
@@ -46,6 +48,10 @@ case $stage in
       for v in $VARIANTS; do vflags+=(--variant "$v"); done
       run variants ${T_VARIANTS:-120} python benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 1 \
         --no-streaming --no-video "${vflags[@]}" --json "$OUT/policy_latency_variants.json"
+    fi
+    if [ -n "${XLA_VARIANT:-}" ]; then  # the paper B=1 rows again under other XLA flags (e.g. CUDA graphs)
+      run xla_variant ${T_XLA:-120} env XLA_FLAGS="${XLA_FLAGS:-} $XLA_VARIANT" python benchmarks/policy_latency.py \
+        --configs paper --dtypes bf16 --batches 1 --no-streaming --no-video --json "$OUT/policy_latency_xla.json"
     fi
     ;;
   attention)  # our Pallas flash kernels (dropout inside) vs XLA / cuDNN at the paper trunk's shape
