@@ -162,3 +162,23 @@ def test_enable_compilation_cache(tmp_path):
         assert jax.config.jax_compilation_cache_dir == path and (tmp_path / "xla").is_dir()
     finally:
         jax.config.update("jax_compilation_cache_dir", old)
+
+
+def test_bf16_policy_holds_cast_params_and_matches_in_program_cast(setup):
+    """A bf16 Policy casts its params once (UVA.compute_params); its actions equal the model
+    sampled on the float32 params, whose programs cast them per call; reassigning casts again."""
+    model, params, _ = setup
+    window = dict(n_obs_steps=4, frame_stride=2, frame_offset=1)
+    pol = Policy(model, params, {"action": NORM}, dtype="bfloat16", **window)
+    held = {x.dtype for x in jax.tree.leaves(pol.params) if jax.numpy.issubdtype(x.dtype, jax.numpy.floating)}
+    assert held == {jax.numpy.dtype("bfloat16")}
+    x = frames((2, 4, 32, 32, 3), seed=3)
+    sample = jax.jit(lambda p, f, k: pol.model.sample_actions(p, {"history_frames": f}, k))
+    ref = NORM.unnormalize(np.asarray(sample(params, x[:, [1, 3]], jax.random.key(5))))
+    a = pol.infer({"pixels": x}, key=5)["actions"]
+    np.testing.assert_array_equal(NORM.normalize(a), NORM.normalize(ref))
+    pol.params = params  # e.g. uva-eval --all-checkpoints swapping checkpoints
+    assert {x.dtype for x in jax.tree.leaves(pol.params["trunk"])} == {jax.numpy.dtype("bfloat16")}
+    np.testing.assert_array_equal(pol.infer({"pixels": x}, key=5)["actions"], a)
+    # float32 policies keep the float32 params (no copy)
+    assert jax.tree.leaves(Policy(model, params, {"action": NORM}, **window).params)[0].dtype == np.float32

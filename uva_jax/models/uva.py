@@ -97,6 +97,18 @@ class UVA:
     def abstract_params(self) -> Params:
         return jax.eval_shape(self.init, jax.random.key(0))
 
+    def compute_params(self, params: Params) -> Params:
+        """``params`` in the dtypes the programs compute in: ``vae`` in ``config.vae_dtype``, the
+        rest in ``config.compute_dtype`` (floating leaves only). Every program applies this cast
+        itself (``_net`` / ``_vae``; a no-op on params already cast), so a server can cast once
+        and hold the result instead of reading float32 weights and casting them on every call;
+        the outputs are the same."""
+        cd, vd = jnp.dtype(self.config.compute_dtype), jnp.dtype(self.config.vae_dtype)
+        return {
+            k: floating_cast(v, vd if k == "vae" else cd) if (vd if k == "vae" else cd) != jnp.float32 else v
+            for k, v in params.items()
+        }
+
     def _net(self, params: Params) -> UVANet:
         dt = jnp.dtype(self.config.compute_dtype)
         if dt != jnp.float32:

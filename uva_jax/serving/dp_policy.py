@@ -126,7 +126,6 @@ class DPPolicy(Policy):
             num_steps=num_steps,
             temperature=temperature,
         )
-        self._jit = jax.jit(self.program)
         self._compiled: dict[Any, Any] = {}
         self._lock = threading.Lock()
         self._calls = 0

@@ -130,7 +130,10 @@ class Policy:
       num_steps: action-diffusion steps (None: the config's ``action_head.sample_steps``).
       temperature: sampling temperature (None: the config's).
       dtype: compute dtype of the trunk, heads and VAE (None: the config's ``compute_dtype`` /
-        ``vae_dtype``); params stay float32.
+        ``vae_dtype``). The policy holds its params cast to these dtypes once, on the device
+        (``UVA.compute_params``, the cast every program makes anyway): a bf16 policy reads bf16
+        weights instead of casting float32 ones on every call; the actions are the same.
+        Assigning ``policy.params`` casts again.
       device: where params live and programs run (None: ``jax.devices()[0]``).
     """
 
@@ -167,13 +170,33 @@ class Policy:
         self.temperature = temperature
         self.layout = obs_layout(cfg, n_obs_steps=n_obs_steps, frame_stride=frame_stride, frame_offset=frame_offset)
         self.device = device if device is not None else jax.devices()[0]
-        self.params = jax.device_put(params, self.device)
+        cast = getattr(self.model, "compute_params", None)
+        lowp = cfg.compute_dtype != "float32" or getattr(cfg, "vae_dtype", "float32") != "float32"
+        self._cast = jax.jit(cast) if cast is not None and lowp else None
+        self.params = params
         self.program = action_program(self.model, self.action_normalizer, num_steps=num_steps, temperature=temperature)
-        self._jit = jax.jit(self.program)
         self._compiled: dict[Any, Any] = {}
         self._lock = threading.Lock()  # compile once even when a server calls infer from several threads
         self._calls = 0
         self._base_key = jax.random.key(int.from_bytes(os.urandom(4), "little"))
+
+    @property
+    def params(self) -> Any:
+        """The params the programs run on: on ``device``, in the model's compute dtypes."""
+        return self._params
+
+    @params.setter
+    def params(self, params: Any) -> None:
+        params = jax.device_put(params, self.device)
+        cast = getattr(self, "_cast", None)  # DPPolicy: none (its programs cast per call)
+        self._params = cast(params) if cast is not None else params
+        # the compiled programs take the leaves as one flat tuple: a call then skips flattening the
+        # nested dict (~0.3 ms for the paper config's 756 leaves on a 2-core CPU)
+        leaves, treedef = jax.tree.flatten(self._params)
+        old = getattr(self, "_treedef", None)
+        if old is not None and old != treedef:
+            raise ValueError(f"params: the tree differs from the policy's ({treedef} vs {old})")
+        self._leaves, self._treedef = tuple(leaves), treedef
 
     # ---- construction ------------------------------------------------------------------------
     @classmethod
@@ -221,7 +244,9 @@ class Policy:
             if sig in self._compiled:
                 return self._compiled[sig], 0.0
             t0 = time.perf_counter()
-            fn = self._jit.lower(self.params, dict(inputs), key).compile()
+            treedef, program = self._treedef, self.program
+            flat = jax.jit(lambda leaves, x, k: program(jax.tree.unflatten(treedef, leaves), x, k))
+            fn = flat.lower(self._leaves, dict(inputs), key).compile()
             self._compiled[sig] = fn
             return fn, (time.perf_counter() - t0) * 1e3
 
@@ -246,7 +271,7 @@ class Policy:
         key = self._key(key)
         fn, compile_ms = self.compiled(inputs, key)
         t1 = time.perf_counter()
-        out = fn(self.params, inputs, key)
+        out = fn(self._leaves, inputs, key)
         actions = np.asarray(out["actions"])
         t2 = time.perf_counter()
         timing = {"infer_ms": (t2 - t0) * 1e3, "program_ms": (t2 - t1) * 1e3, "batch_size": int(actions.shape[0])}
@@ -336,9 +361,11 @@ class StreamingPolicy:
             _ENCODERS[model] = jax.jit(model.encode_frames)
         self._encode = _ENCODERS[model]
 
-        def sample(params, moments, extras, key):
+        treedef = policy._treedef
+
+        def sample(leaves, moments, extras, key):
             obs = {"history_moments": jnp.stack(moments, axis=1), **extras}
-            return policy.program(params, obs, key)
+            return policy.program(jax.tree.unflatten(treedef, leaves), obs, key)
 
         self._sample = jax.jit(sample)
         self.reset()
@@ -405,7 +432,7 @@ class StreamingPolicy:
                 self._moments[i] = m[:, j]
         t1 = time.perf_counter()
         key = pol._key(key)
-        out = self._sample(pol.params, tuple(self._moments[i] for i in needed), inputs, key)
+        out = self._sample(pol._leaves, tuple(self._moments[i] for i in needed), inputs, key)
         actions = np.asarray(out["actions"])
         t2 = time.perf_counter()
         for i in [i for i in self._moments if i < min(needed)]:  # indices only grow: never needed again
