@@ -141,11 +141,13 @@ def _timed(fn, args, reps: int) -> dict:
 
 def breakdown(model: UVA, params, b: int, steps_list: list[int], reps: int) -> list[dict]:
     """Where a policy call's time goes, each part its own jitted program on device-resident
-    inputs (no host transfer): VAE encode of the history, the trunk pass, the action head's
-    aggregation, the diffusion loop at each step count, and one denoiser evaluation."""
+    inputs (no host transfer) and params in the compute dtypes (as a ``Policy`` holds them): VAE
+    encode of the history, the trunk pass, the action head's aggregation, the diffusion loop at
+    each step count, and one denoiser evaluation."""
     import jax.numpy as jnp
 
     cfg = model.config
+    params = jax.jit(model.compute_params)(params)  # as a Policy holds them (cast once)
     s = cfg.image_size
     frames = jnp.asarray(np.random.default_rng(1).integers(0, 256, (b, cfg.n_history, s, s, 3), np.uint8))
     key = jax.random.key(0)
