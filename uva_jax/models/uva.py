@@ -103,11 +103,11 @@ class UVA:
         itself (``_net`` / ``_vae``; a no-op on params already cast), so a server can cast once
         and hold the result instead of reading float32 weights and casting them on every call;
         the outputs are the same."""
-        cd, vd = jnp.dtype(self.config.compute_dtype), jnp.dtype(self.config.vae_dtype)
-        return {
-            k: floating_cast(v, vd if k == "vae" else cd) if (vd if k == "vae" else cd) != jnp.float32 else v
-            for k, v in params.items()
-        }
+        out = {}
+        for k, v in params.items():
+            dt = jnp.dtype(self.config.vae_dtype if k == "vae" else self.config.compute_dtype)
+            out[k] = v if dt == jnp.float32 else floating_cast(v, dt)
+        return out
 
     def _net(self, params: Params) -> UVANet:
         dt = jnp.dtype(self.config.compute_dtype)
