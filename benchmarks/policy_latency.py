@@ -51,7 +51,7 @@ from uva_jax.serving.policy import (  # noqa: E402
     enable_compilation_cache,
     window_from_config,
 )
-from uva_jax.training.metrics import peak_flops, roofline_ms  # noqa: E402
+from uva_jax.training.metrics import peak_flops, roofline_ms, step_flops  # noqa: E402
 
 DTYPES = {"fp32": "float32", "bf16": "bfloat16"}
 
@@ -200,13 +200,8 @@ def breakdown(model: UVA, params, b: int, steps_list: list[int], reps: int) -> l
 
 def _cost(fn, args) -> dict:
     """GFLOPs of a jitted function from XLA's cost analysis of its lowered (unoptimised) HLO."""
-    try:
-        cost = fn.lower(*args).cost_analysis()
-        if isinstance(cost, list | tuple):
-            cost = cost[0]
-        return {"gflop": float(cost.get("flops", 0.0)) / 1e9}
-    except Exception:  # noqa: BLE001 - a backend without cost analysis
-        return {"gflop": float("nan")}
+    flops = step_flops(fn.lower(*args))
+    return {"gflop": flops / 1e9 if flops is not None else float("nan")}
 
 
 def _nbytes(tree, dtype) -> int:

@@ -67,7 +67,7 @@ def roofline_ms(flops: float, nbytes: float, device: Any | None = None) -> float
 
 
 def step_flops(compiled: Any) -> float | None:
-    """FLOPs of one compiled step from XLA's cost analysis (None where unavailable)."""
+    """FLOPs of one compiled (or lowered) step from XLA's cost analysis (None where unavailable)."""
     try:
         cost = compiled.cost_analysis()
         if isinstance(cost, list | tuple):
