@@ -5,7 +5,9 @@
 
 Runs the vectorised expert in fixed-size batches (one jit compile), keeps the successful episodes
 (unless ``--keep-failures``; dropped ones are counted and logged), truncates each episode
-``--tail`` steps after its first success and streams them into
+at its first success (as Diffusion Policy's human PushT demos end: the last recorded pair is the
+observation before success and the action that reached it; ``--tail N`` keeps N more steps of the
+frozen success state, labelled with a hold action) and streams them into
 :func:`data_pipelines.writer.write_dataset`.
 
 Episode fields: ``frames`` (T, 96, 96, 3) uint8 observations, ``actions`` (T, 2) absolute target
@@ -30,7 +32,7 @@ from data_pipelines.writer import write_dataset
 from uva_jax.data.episodes import Episode
 
 log = logging.getLogger("data_pipelines.generate")
-GENERATOR_VERSION = "1.0.0"
+GENERATOR_VERSION = "1.1.0"  # 1.1: episodes end at success (tail 0), hold actions in a tail
 TASKS = ("pusht", "pusht_m", "two_block")
 
 
@@ -40,15 +42,20 @@ def assemble_episodes(
     task: str,
     ids: list[str],
     keep_failures: bool = False,
-    tail: int = 5,
+    tail: int = 0,
 ) -> tuple[list[Episode], int]:
     """Cut a batch of rollouts into Episode dicts; returns ``(episodes, n_dropped_failures)``.
 
     ``batch`` holds numpy arrays: ``pixels`` (N, T+1, H, W, 3), ``actions`` (N, T, 2),
     ``agent_pos`` (N, T+1, 2), ``state`` (N, T+1, k), ``success`` (N,), ``steps`` (N,) steps to first
     success, and optionally ``goals`` (N, 3), ``assignment`` (N, 2), ``targets`` (N, 2, 2).
-    A successful episode keeps ``min(steps + tail, T)`` steps; a failure keeps all T.
+    A successful episode keeps ``min(steps + tail, T)`` steps; a failure keeps all T. The rollouts
+    freeze at success, so frames from ``steps`` on repeat the success state and the actions the
+    expert computed there were never executed: a tail's actions are replaced by the hold command
+    (the agent's own position), which is what the frozen frames show.
     """
+    if tail < 0:
+        raise ValueError(f"tail must be >= 0, got {tail}")
     actions = np.asarray(batch["actions"])
     n, t_max = actions.shape[:2]
     if len(ids) != n:
@@ -61,9 +68,13 @@ def assemble_episodes(
             dropped += 1
             continue
         length = min(int(batch["steps"][i]) + tail, t_max) if ok else t_max
+        acts = np.array(actions[i, :length], np.float32)
+        if ok:
+            s = int(batch["steps"][i])
+            acts[s:] = np.asarray(batch["agent_pos"][i, s:length], np.float32)  # frozen: hold
         ep: Episode = {
             "frames": np.asarray(batch["pixels"][i, :length], np.uint8),
-            "actions": np.asarray(actions[i, :length], np.float32),
+            "actions": acts,
             "agent_pos": np.asarray(batch["agent_pos"][i, :length], np.float32),
             "state": np.asarray(batch["state"][i, :length], np.float32),
             "success": ok,
@@ -174,7 +185,7 @@ def generate_episodes(
     noise_std: float = 3.0,
     top_k: int = 3,
     max_steps: int = 300,
-    tail: int = 5,
+    tail: int = 0,
     max_batches: int | None = None,
     stats: dict[str, int] | None = None,
     progress: bool = True,
@@ -241,7 +252,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise-std", type=float, default=3.0, help="expert target noise (px)")
     p.add_argument("--top-k", type=int, default=3, help="PushT expert: sample among the top-k contacts")
     p.add_argument("--max-steps", type=int, default=300, help="episode step budget")
-    p.add_argument("--tail", type=int, default=5, help="steps kept after the first success")
+    p.add_argument(
+        "--tail", type=int, default=0, help="frozen steps kept after the first success (hold actions; 0 = DP's demos)"
+    )
     p.add_argument("--val-ratio", type=float, default=0.02)
     p.add_argument("--shard-size", type=int, default=256)
     p.add_argument("--overwrite", action="store_true")

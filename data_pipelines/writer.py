@@ -98,7 +98,10 @@ def _prepare(ep: Episode, schema: Mapping[str, Mapping[str, Any]]) -> dict[str, 
 
 def _split_indices(n: int, val_ratio: float, seed: int) -> np.ndarray:
     """Boolean (n,) mask of the validation episodes: ``round(n * val_ratio)`` of them (>= 1 when
-    ``val_ratio > 0`` and ``n >= 2``), drawn by a seeded permutation."""
+    ``val_ratio > 0`` and ``n >= 2``, at most ``n - 1``), drawn without replacement by
+    ``np.random.default_rng(seed).choice`` as Diffusion Policy's / UVA's ``get_val_mask``: with the
+    official ``val_ratio=0.02, seed=42`` an import of DP's 206-episode PushT zarr holds out the same
+    episodes as the official runs (18, 90, 134, 157)."""
     if not 0.0 <= val_ratio < 1.0:
         raise ValueError(f"val_ratio must be in [0, 1), got {val_ratio}")
     n_val = int(round(n * val_ratio))
@@ -106,7 +109,8 @@ def _split_indices(n: int, val_ratio: float, seed: int) -> np.ndarray:
         n_val = max(n_val, 1)
     n_val = min(n_val, max(n - 1, 0))
     mask = np.zeros(n, bool)
-    mask[np.random.default_rng(seed).permutation(n)[:n_val]] = True
+    if n_val:
+        mask[np.random.default_rng(seed).choice(n, size=n_val, replace=False)] = True
     return mask
 
 
@@ -116,7 +120,7 @@ def write_dataset(
     *,
     metadata: Mapping[str, Any],
     val_ratio: float = 0.02,
-    seed: int = 0,
+    seed: int = 42,
     shard_size: int = 256,
     overwrite: bool = False,
     min_length: int = 1,
@@ -130,7 +134,7 @@ def write_dataset(
         metadata: descriptive metadata merged into ``metadata.json`` (task, fps, action units,
             generator version, ...); the writer's computed keys (counts, shapes, shards) win.
         val_ratio: fraction of episodes held out as the ``val`` split.
-        seed: seed of the train/val permutation.
+        seed: seed of the train/val draw (42, as the official PushT task config).
         shard_size: episodes per ArrayRecord shard.
         overwrite: replace an existing ``out_dir``.
         min_length: minimal episode length passed to ``validate_episode``.

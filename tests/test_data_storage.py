@@ -94,6 +94,20 @@ def test_round_trip(written):
     assert not np.allclose(ns["actions"]["mean"], train_acts.mean(0)) and ns["split"] == "all"
 
 
+def test_split_is_the_official_val_mask():
+    """DP / UVA ``get_val_mask``: ``default_rng(seed).choice(n, max(1, round(n r)), replace=False)``,
+    at most n - 1; the official PushT config (val_ratio 0.02, seed 42) on DP's 206 demos holds out
+    episodes 18, 90, 134 and 157 (the official runs' split)."""
+    from data_pipelines.writer import _split_indices
+
+    assert np.flatnonzero(_split_indices(206, 0.02, 42)).tolist() == [18, 90, 134, 157]
+    for n, r in ((10, 0.3), (50, 0.02), (7, 0.5), (3, 0.01)):
+        want = np.zeros(n, bool)
+        want[np.random.default_rng(5).choice(n, size=min(max(1, round(n * r)), n - 1), replace=False)] = True
+        np.testing.assert_array_equal(_split_indices(n, r, 5), want)
+    assert not _split_indices(1, 0.5, 0).any() and not _split_indices(10, 0.0, 0).any()
+
+
 def test_split_deterministic_given_seed(tmp_path):
     def val_ids(name, seed):
         write_dataset(_episodes(), tmp_path / name, metadata={}, val_ratio=0.3, seed=seed)
@@ -237,14 +251,23 @@ def _fake_rollouts(n: int = 4, t: int = 12, two_block: bool = False) -> dict:
 def test_assemble_episodes_truncates_and_drops(tmp_path):
     b = _fake_rollouts()
     ids = [f"pusht-{i}" for i in range(4)]
-    eps, dropped = assemble_episodes(b, task="pusht", ids=ids, tail=5)
+    eps, dropped = assemble_episodes(b, task="pusht", ids=ids)
     assert dropped == 1 and [e["episode_id"] for e in eps] == ["pusht-0", "pusht-2", "pusht-3"]
+    # by default an episode ends as DP's human demos: the last pair is the observation before
+    # success and the action that reached it (frames[steps] is the first success state)
+    assert [len(e["actions"]) for e in eps] == [4, 9, 12]
+    np.testing.assert_array_equal(eps[1]["actions"], b["actions"][2, :9])
+    np.testing.assert_array_equal(eps[1]["frames"], b["pixels"][2, :9])
+    eps, dropped = assemble_episodes(b, task="pusht", ids=ids, tail=5)
     assert [len(e["actions"]) for e in eps] == [9, 12, 12]  # min(steps + tail, T)
     e0 = eps[0]
     np.testing.assert_array_equal(e0["frames"], b["pixels"][0, :9])  # frames[t] precedes actions[t]
-    np.testing.assert_array_equal(e0["actions"], b["actions"][0, :9])
+    np.testing.assert_array_equal(e0["actions"][:4], b["actions"][0, :4])  # executed
+    np.testing.assert_array_equal(e0["actions"][4:], b["agent_pos"][0, 4:9])  # frozen tail: hold
     np.testing.assert_array_equal(e0["state"], b["state"][0, :9])
     assert e0["goal_pose"].shape == (3,) and e0["success"] is True
+    with pytest.raises(ValueError, match="tail"):
+        assemble_episodes(b, task="pusht", ids=ids, tail=-1)
     kept, dropped = assemble_episodes(b, task="pusht", ids=ids, keep_failures=True)
     assert dropped == 0 and len(kept[1]["actions"]) == 12 and kept[1]["success"] is False
     # the assembled episodes are valid and round-trip through the writer

@@ -165,9 +165,12 @@ def test_trunk_pallas_attention_in_training():
 def export_for_cuda(monkeypatch):
     """``jax.export`` for the cuda platform on this CPU with the kernels compiled (not interpreted);
     the lowering asks for the local GPU's compute capability, so pretend an H100 (9.0)."""
-    from jax._src.pallas.triton import pallas_call_registration as reg
+    try:  # a private hook: if a jax release moves it, skip with the reason rather than fail
+        from jax._src.pallas.triton import pallas_call_registration as reg
 
-    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info", lambda *a, **k: type("G", (), {"compute_capability": 90}))
+        monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info", lambda *a, **k: type("G", (), {"compute_capability": 90}))
+    except (ImportError, AttributeError) as e:
+        pytest.skip(f"jax {jax.__version__} has no Pallas-Triton compute-capability hook to fake an H100 ({e})")
     monkeypatch.setattr(fa, "_interpret", lambda: False)
     ok = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
     return lambda fn, *args: jax.export.export(jax.jit(fn), platforms=["cuda"], disabled_checks=ok)(*args)
