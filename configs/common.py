@@ -158,6 +158,9 @@ def data(**kw) -> mlc.ConfigDict:
         latent_cache="",
         val_split="val",
         val_latent_cache="",
+        # DP's max_train_episodes: train on a seeded subset of the train split (0 = all episodes)
+        max_train_episodes=0,
+        train_subset_seed=42,
         augment=dict(enabled=True, crop=91, crop_p=0.5, blur_kernel=5, blur_sigma=(0.1, 2.0), blur_p=0.5),
     )
     d.update(kw)

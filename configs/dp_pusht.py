@@ -1,7 +1,7 @@
 """Diffusion Policy, CNN variant (DP-C, ``model.name = "dp_cnn"``) on PushT: the UVA paper's baseline,
 trained and evaluated in our harness (same datasets, trainer, runner and seeds as UVA).
 
-Arg: ``VARIANT[,history=N]``.
+Arg: ``VARIANT[,history=N][,task=pusht|pusht_m]``.
 
 - ``paper`` (default): DP's published PushT-image CNN run (``image/pusht/diffusion_policy_cnn``:
   ``train_diffusion_unet_hybrid_workspace`` + ``task/pusht_image``): ResNet-18 (random init,
@@ -11,12 +11,18 @@ Arg: ``VARIANT[,history=N]``.
   steps; crop 84 of 96. 262,709,026 parameters (11,197,088 encoder + 251,511,938 UNet; the paper
   quotes 262.69 M). Optimizer / EMA: DP's own defaults (AdamW lr 1e-4, betas (0.95, 0.999),
   wd 1e-6, cosine with 500 warmup steps; EMA power 0.75, max 0.9999), batch 64; ``num_steps``
-  is common.train()'s 100k (DP trained 3050 epochs over <= 90 episodes).
+  is common.train()'s 100k (DP trained 3050 epochs over <= 90 episodes). Data: DP's
+  ``max_train_episodes=90``, the seeded subset of the training episodes DP draws
+  (``data.max_train_episodes``; 0 trains on all of them, as UVA's config and ``small`` do).
 - ``small``: a one-GPU budget comparable to ``uva_pusht.py:small`` (6.96 M trainable): ResNet widths
   halved (32..256), UNet down_dims (64, 128, 256); 7,700,546 parameters (2,811,264 encoder +
   4,889,282 UNet). DP's optimizer / EMA as ``paper``; batch 32 and 30k steps as ``uva_pusht.py:small``.
 - ``tiny``: CPU tests (32x32 frames, crop 28, 2-stage ResNet of width 16/32, UNet (16, 32), horizon
   8, 10 inference steps); 80,874 parameters.
+
+``task=pusht_m``: multi-goal PushT (the UVA paper's DP-C PushT-M row and its history sweep, which
+the UVA authors trained themselves: all training episodes, no DP episode cap); evaluate with
+``uva-eval policy --task pusht_m``.
 
 ``history=N`` (history-length sweep): n_obs_steps = N frames (and agent_pos) in the condition; the
 horizon grows to fit the executed chunk when needed (``max(16, ceil((N - 1 + 8) / 4) * 4)``). The
@@ -88,7 +94,7 @@ def _data(horizon: int, n_obs: int, n_action_steps: int) -> common.mlc.ConfigDic
 
 
 def get_config(arg: str | None = None):
-    a = common.parse_arg(arg, history=2)
+    a = common.parse_arg(arg, history=2, task="pusht")
     variant = a.variant or "paper"
     if variant not in ("paper", "small", "tiny"):
         raise ValueError(f"dp_pusht: unknown variant {variant!r} (paper|small|tiny)")
@@ -96,7 +102,9 @@ def get_config(arg: str | None = None):
     if n_obs < 1:
         raise ValueError(f"dp_pusht: history must be >= 1, got {n_obs}")
     cfg = common.mlc.ConfigDict()
-    cfg.task = "pusht"
+    if a.task not in ("pusht", "pusht_m"):
+        raise ValueError(f"dp_pusht: unknown task {a.task!r} (pusht|pusht_m)")
+    cfg.task = a.task
     cfg.variant = variant
     cfg.seed = 42
     if variant == "tiny":
@@ -124,6 +132,8 @@ def get_config(arg: str | None = None):
         if variant == "small":
             cfg.model.update(resnet_widths=(32, 64, 128, 256), down_dims=(64, 128, 256))
     cfg.data = _data(horizon, n_obs, n_act)
+    if variant == "paper" and a.task == "pusht":  # DP's task/pusht_image: 90 training episodes (seed 42)
+        cfg.data.max_train_episodes = 90
     cfg.train = common.train()
     if variant in ("paper", "small"):  # DP's own optimizer / EMA (train_diffusion_unet_hybrid_workspace.yaml)
         cfg.train.batch_size = 64

@@ -9,9 +9,12 @@ Arg: ``VARIANT[,stage=0|1|2][,history=H][,action_only=1]``
   4, 8 on PushT-M). Frames keep their spacing (every 4 env steps; every 2 for ``tiny``) and the
   current observation stays the last history frame, so the window grows to ``stride * (H +
   n_future)`` steps and the policy sees ``n_obs_steps = stride * H`` observations.
-* ``action_only=1``: the paper's UVA-action ablation: the same model without the video head,
-  trained in policy mode only (the official code's ``predict_video=False`` with
-  ``selected_training_mode=policy_model``).
+* ``action_only=1``: the paper's UVA-action ablation ("video generation part is excluded, and the
+  model is trained solely as a policy model"): the same model without the video head, trained in
+  policy mode only. The official code has no such config: ``selected_training_mode=policy_model``
+  trains it (with ``predict_video=False`` it trains but cannot sample, and with
+  ``predict_video=True`` it keeps an untrained video head); ours builds no video head and samples
+  actions as the full model does.
 
 Usage: ``configs/uva_pusht.py:small,stage=1`` plus dotted overrides, e.g.
 ``--config.model.trunk.width=384 --config.data.path=data/pusht``;
@@ -62,5 +65,10 @@ def get_config(arg: str | None = None):
     if a.history:
         common.set_history(cfg, int(a.history))
     if a.action_only:
+        if a.stage:
+            raise ValueError(
+                f"uva_pusht: action_only=1 is the single-stage UVA-action ablation; stage={a.stage} would "
+                "train or start from a video model"
+            )
         common.action_only(cfg)
     return common.apply_stage(cfg, a.stage)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 
 from uva_jax.cli import info
@@ -199,6 +200,54 @@ def test_uva_action_config_has_no_video_head():
     assert n(ablated) < n(full)
     with pytest.raises(ValueError, match="video head"):
         UVA(m).generate_video(None, {}, jax.random.key(0))
+    for stage in (1, 2):  # UVA-action is never trained from (or as) a video model
+        with pytest.raises(ValueError, match="action_only"):
+            load_config(f"configs/uva_pusht.py:tiny,action_only=1,stage={stage}")
+
+
+def test_dp_paper_trains_on_dps_subset_of_episodes(tmp_path):
+    """DP's task/pusht_image trains on ``max_train_episodes=90`` of the training episodes, drawn by
+    ``downsample_mask``: ``default_rng(42).choice(n_train, 90, replace=False)`` in episode order."""
+    from data_pipelines.writer import write_dataset
+    from uva_jax.configs_io import load_config, model_config
+    from uva_jax.data.storage import EpisodeSubset, downsample_indices, open_dataset
+    from uva_jax.training.inputs import build_inputs, select_train_episodes
+
+    assert load_config("configs/dp_pusht.py:paper").data.max_train_episodes == 90
+    assert load_config("configs/dp_pusht.py:small").data.max_train_episodes == 0
+    pm = load_config("configs/dp_pusht.py:paper,task=pusht_m")
+    assert pm.task == "pusht_m" and pm.data.max_train_episodes == 0
+    with pytest.raises(ValueError, match="task"):
+        load_config("configs/dp_pusht.py:paper,task=lift")
+    assert load_config("configs/uva_pusht.py:paper").data.max_train_episodes == 0
+    want = np.zeros(202, bool)
+    want[np.random.default_rng(42).choice(202, size=90, replace=False)] = True
+    np.testing.assert_array_equal(downsample_indices(202, 90, 42), np.flatnonzero(want))
+    np.testing.assert_array_equal(downsample_indices(50, 90), np.arange(50))
+    np.testing.assert_array_equal(downsample_indices(50, 0), np.arange(50))
+
+    rng = np.random.default_rng(0)
+    eps = [
+        {
+            "frames": rng.integers(0, 256, (20, 16, 16, 3), dtype=np.uint8),
+            "actions": rng.uniform(0, 512, (20, 2)).astype(np.float32),
+            "agent_pos": rng.uniform(0, 512, (20, 2)).astype(np.float32),
+            "episode_id": f"ep{i:03d}",
+        }
+        for i in range(12)
+    ]
+    write_dataset(eps, tmp_path / "d", metadata={"task": "pusht"}, val_ratio=0.2)
+    train = open_dataset(tmp_path / "d", "train")
+    cfg = load_config("configs/dp_pusht.py:tiny")
+    assert select_train_episodes(train, cfg.data) is train  # 0 = all
+    cfg.data.max_train_episodes = 4
+    sub = select_train_episodes(train, cfg.data)
+    chosen = np.sort(np.random.default_rng(42).choice(len(train), 4, replace=False))
+    assert isinstance(sub, EpisodeSubset) and len(sub) == 4
+    assert [e["episode_id"] for e in sub] == [train[int(i)]["episode_id"] for i in chosen]
+    cfg.data.path = str(tmp_path / "d")
+    inputs = build_inputs(cfg, model_config(cfg), global_batch=2, seed=0)
+    assert len(inputs.val_sources) == 1 and next(iter(inputs.loader))["actions"].shape[0] == 2
 
 
 def test_attention_kernel_choice():

@@ -223,6 +223,44 @@ class EpisodeSource:
             yield self[i]
 
 
+def downsample_indices(n: int, max_n: int | None, seed: int = 42) -> np.ndarray:
+    """Sorted indices of at most ``max_n`` of ``n`` episodes: all when ``max_n`` is 0 / None or
+    ``n <= max_n``, else ``default_rng(seed).choice(n, max_n, replace=False)`` in episode order, as
+    Diffusion Policy's ``downsample_mask`` draws its ``max_train_episodes`` (e.g. 90 on PushT)."""
+    if max_n is not None and max_n < 0:
+        raise ValueError(f"max_train_episodes must be >= 0, got {max_n}")
+    if not max_n or n <= max_n:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, size=int(max_n), replace=False))
+
+
+class EpisodeSubset:
+    """A view of some episodes of a source (``len``, ``[i]``), in the given order."""
+
+    def __init__(self, episodes: Any, indices: Sequence[int]):
+        self.episodes = episodes
+        self.indices = [int(i) for i in indices]
+        n = len(episodes)
+        bad = [i for i in self.indices if not 0 <= i < n]
+        if bad:
+            raise IndexError(f"episode indices {bad[:5]} out of range for {n} episodes ({episodes!r})")
+        if hasattr(episodes, "lengths"):
+            lengths = list(episodes.lengths)
+            self.lengths = [lengths[i] for i in self.indices]
+        for attr in ("path", "split", "metadata", "norm_stats", "schema"):
+            if hasattr(episodes, attr):
+                setattr(self, attr, getattr(episodes, attr))
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __repr__(self) -> str:
+        return f"EpisodeSubset({self.episodes!r}, {len(self)} episodes)"
+
+    def __getitem__(self, index: int) -> Episode:
+        return self.episodes[self.indices[index]]
+
+
 def open_dataset(path: str | os.PathLike, split: str = "train") -> EpisodeSource:
     """Open one split of a dataset directory written by ``data_pipelines.writer.write_dataset``.
 

@@ -14,7 +14,7 @@ from uva_jax.config import UVAConfig
 from uva_jax.data.episodes import DataError
 from uva_jax.data.latent_cache import CachedEpisodes, LatentCache
 from uva_jax.data.loader import LoaderConfig, WindowSource, make_loader
-from uva_jax.data.storage import open_dataset
+from uva_jax.data.storage import EpisodeSubset, downsample_indices, open_dataset
 from uva_jax.data.transforms import AugmentConfig, MinMaxNormalizer
 from uva_jax.data.windows import WindowSpec
 
@@ -83,6 +83,15 @@ class Inputs:
     local_batch: int
 
 
+def select_train_episodes(episodes: Any, data_cfg: Any) -> Any:
+    """The training episodes: all of them, or DP's seeded subset when ``data.max_train_episodes``
+    is set (``downsample_indices`` with ``data.train_subset_seed``, in episode order)."""
+    cap = int(data_cfg.get("max_train_episodes", 0) or 0)
+    if not cap or len(episodes) <= cap:
+        return episodes
+    return EpisodeSubset(episodes, downsample_indices(len(episodes), cap, int(data_cfg.get("train_subset_seed", 42))))
+
+
 def build_inputs(cfg: Any, model_cfg: UVAConfig, *, global_batch: int, seed: int) -> Inputs:
     spec = WindowSpec.from_configs(cfg.data, model_cfg)
     srcs = _sources(cfg.data)
@@ -104,6 +113,7 @@ def build_inputs(cfg: Any, model_cfg: UVAConfig, *, global_batch: int, seed: int
         eps = first if path == srcs[0][0] else open_dataset(path, "train")
         if cache:
             eps = CachedEpisodes(eps, LatentCache(cache), seed=seed)
+        eps = select_train_episodes(eps, cfg.data)
         train_sources.append(WindowSource(eps, spec, norms, act_dim=model_cfg.act_dim))
         weights.append(weight)
         try:
