@@ -98,18 +98,20 @@ def test_psnr_matches_numpy_reference():
 def trained(dataset, tmp_path_factory):
     """40 steps of the micro VAE (shared by the learning, UVA-loading and CLI tests)."""
     wd = tmp_path_factory.mktemp("vae") / "wd"
-    return wd, vt.train_vae(micro_config(steps=40, log_every=5, eval_every=20), dataset, wd)
+    return wd, vt.train_vae(micro_config(steps=40, log_every=5, eval_every=5), dataset, wd)
 
 
 def test_loss_decreases_and_psnr_increases(trained):
     wd, res = trained
     train, ev = _records(wd, "train"), _records(wd, "eval")
-    assert [r["step"] for r in train] == list(range(5, 45, 5)) and [r["step"] for r in ev] == [20, 40]
+    assert [r["step"] for r in train] == list(range(5, 45, 5)) and [r["step"] for r in ev] == list(range(5, 45, 5))
     assert all(np.isfinite(r["loss"]) and r["steps_per_s"] > 0 and r["lr"] == pytest.approx(2e-3) for r in train)
     assert train[-1]["loss"] < 0.6 * train[0]["loss"], [r["loss"] for r in train]
     assert train[-1]["psnr"] > train[0]["psnr"] + 3, [r["psnr"] for r in train]
-    assert ev[1]["psnr"] > ev[0]["psnr"] and ev[1]["psnr_orig"] > ev[0]["psnr_orig"], ev
-    assert res["step"] == 40 and res["psnr"] == pytest.approx(ev[1]["psnr"]) and res["eval_split"] == "val"
+    # held-out PSNR (2 val episodes) after 40 steps vs after 5: +1.6 to +4.4 dB over four splits;
+    # between neighbouring evals it can dip by ~1 dB at this learning rate, so compare the ends
+    assert ev[-1]["psnr"] > ev[0]["psnr"] + 1 and ev[-1]["psnr_orig"] > ev[0]["psnr_orig"] + 1, ev
+    assert res["step"] == 40 and res["psnr"] == pytest.approx(ev[-1]["psnr"]) and res["eval_split"] == "val"
     assert res["eval_frames"] == 16 and res["resumed_from"] is None
     import imageio.v3 as iio
 
