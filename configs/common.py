@@ -158,11 +158,25 @@ def data(**kw) -> mlc.ConfigDict:
         latent_cache="",
         val_split="val",
         val_latent_cache="",
+        # action dims min-max normalised (None = all; the others pass through): the official
+        # robomimic / LIBERO absolute-action normaliser is position only (0, 1, 2), UMI's none ()
+        action_norm_dims=None,
         # DP's max_train_episodes: train on a seeded subset of the train split (0 = all episodes)
         max_train_episodes=0,
         train_subset_seed=42,
-        augment=dict(enabled=True, crop=91, crop_p=0.5, blur_kernel=5, blur_sigma=(0.1, 2.0), blur_p=0.5),
+        augment=dict(
+            enabled=True,
+            crop=91,
+            crop_p=0.5,
+            blur_kernel=5,
+            blur_sigma=(0.1, 2.0),
+            blur_p=0.5,
+            color_jitter=(0.0, 0.0, 0.0, 0.0),
+            color_jitter_p=1.0,
+        ),
     )
+    if "augment" in kw:  # a task's augmentation overrides the fields it names (all stay overridable)
+        kw = dict(kw, augment={**d["augment"], **kw["augment"]})
     d.update(kw)
     return mlc.ConfigDict(d)
 
@@ -275,9 +289,25 @@ def tiny_model(**kw) -> mlc.ConfigDict:
     return m
 
 
-def experiment(name: str, task: str, arg: str | None, variants: dict, default: str = "paper", **data_kw):
-    """Top-level config: ``task``, ``variant``, ``seed``, ``data`` and ``model = variants[variant]()``."""
-    variant = parse_arg(arg).variant or default
+def experiment(
+    name: str,
+    task: str,
+    arg: str | None,
+    variants: dict,
+    default: str = "paper",
+    stage1_model: dict | None = None,
+    **data_kw,
+):
+    """Top-level config: ``task``, ``variant``, ``seed``, ``data`` and ``model = variants[variant]()``.
+
+    Arg: ``VARIANT[,stage=0|1|2]`` (the official two-stage recipe, :func:`apply_stage`; ``stage1_model``
+    holds model fields that stage 1 also resets, e.g. UMI's proprioception). Other keys are refused.
+    """
+    a = parse_arg(arg, stage=0)
+    unknown = sorted(set(a) - {"variant", "stage"})
+    if unknown:
+        raise ValueError(f"{name}: unknown config arg(s) {unknown} (accepted: VARIANT, stage=0|1|2)")
+    variant = a.variant or default
     if variant not in variants:
         raise ValueError(f"{name}: unknown variant {variant!r} ({'|'.join(variants)})")
     cfg = mlc.ConfigDict()
@@ -287,4 +317,6 @@ def experiment(name: str, task: str, arg: str | None, variants: dict, default: s
     cfg.data = data(**data_kw)
     cfg.model = variants[variant]()
     cfg.train = train()
-    return cfg
+    if int(a.stage) == 1 and stage1_model:
+        cfg.model.update(stage1_model)
+    return apply_stage(cfg, int(a.stage))

@@ -1,6 +1,12 @@
 """UVA on robomimic ToolHang: 240x240 side-view frames, 10-d absolute actions.
 
-Variants: ``paper`` (default, official shapes; vision only as the official defaults) and ``tiny``.
+Variants: ``paper`` (default, official shapes; vision only as the official defaults) and ``tiny``;
+``,stage=1|2`` for the two-stage recipe.
+
+Data as the official ``task/toolhang.yaml``: no augmentation (``data_aug: false``), the action
+normaliser on position only (rot6d and gripper pass through), the ``sideview_image`` camera (the
+importer's default for ToolHang files). Still needed from the user: absolute 10-d actions
+(position, rot6d, gripper; robomimic's ``*_abs`` datasets converted to rot6d).
 """
 
 from __future__ import annotations
@@ -17,4 +23,6 @@ def get_config(arg: str | None = None):
             "paper": lambda: common.model(image_size=240, act_dim=10),
             "tiny": lambda: common.tiny_model(act_dim=10),
         },
+        augment=dict(enabled=False),
+        action_norm_dims=(0, 1, 2),
     )

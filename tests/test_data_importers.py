@@ -144,21 +144,45 @@ def test_hdf5_libero_roundtrip(tmp_path: Path) -> None:
     eps = synth()
     p = tmp_path / "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5"
     write_hdf5(p, eps)
-    got = list(import_episodes("hdf5", p))
+    got = list(import_episodes("hdf5", p, libero_orient=False))
     assert [g["episode_id"] for g in got] == ["demo_0", "demo_2", "demo_10"]
     for g, e in zip(got, eps[::-1], strict=True):  # demo_0 holds eps[2]
         np.testing.assert_array_equal(g["frames"], e["frames"])
         np.testing.assert_array_equal(g["actions"], e["actions"])
         np.testing.assert_array_equal(g["state"], e["state"])
         assert g["language"] == "turn on the stove"
-    flipped = list(import_episodes("hdf5", p, libero_orient=True))
+    # LIBERO frames (agentview_rgb) are stored upside down: by default flipped as the official dataset
+    flipped = list(import_episodes("hdf5", p))
     np.testing.assert_array_equal(flipped[0]["frames"], np.rot90(eps[2]["frames"], 2, axes=(1, 2))[:, :, ::-1])
+    np.testing.assert_array_equal(flipped[0]["frames"], eps[2]["frames"][:, ::-1])  # = a vertical flip
     p2 = tmp_path / "other.hdf5"
     write_hdf5(p2, eps[:2], problem_info={"language_instruction": "open the drawer"}, with_actions=False)
     got = list(import_episodes("hdf5", p2, state_keys=["ee_pos"]))
     assert all(not g["has_actions"] and g["language"] == "open the drawer" for g in got)
     assert got[0]["state"].shape == (LENGTHS[1], 3)
     assert all("actions" not in g for g in import_episodes("hdf5", p, drop_actions=True))
+
+
+def test_hdf5_default_camera_is_not_the_wrist(tmp_path: Path) -> None:
+    """ToolHang files have no agentview: the default is the side view (the official camera), never
+    the alphabetically first ``robot0_eye_in_hand_image``; robomimic frames are not re-oriented."""
+    import h5py
+
+    eps = synth()
+    p = tmp_path / "tool_hang.hdf5"
+    with h5py.File(p, "w") as f:
+        for k, e in enumerate(eps):
+            g = f.create_group(f"data/demo_{k}")
+            g.create_dataset("actions", data=e["actions"])
+            g.create_dataset("obs/robot0_eye_in_hand_image", data=e["frames"][:, ::-1])
+            g.create_dataset("obs/sideview_image", data=e["frames"])
+    got = list(import_episodes("hdf5", p))
+    np.testing.assert_array_equal(got[0]["frames"], eps[0]["frames"])
+    with h5py.File(p, "a") as f:
+        for k in range(len(eps)):
+            f[f"data/demo_{k}/obs/shoulder_cam"] = f[f"data/demo_{k}/obs/sideview_image"]
+            del f[f"data/demo_{k}/obs/sideview_image"]
+    np.testing.assert_array_equal(next(iter(import_episodes("hdf5", p)))["frames"], eps[0]["frames"])
 
 
 def test_hdf5_bad_inputs(tmp_path: Path) -> None:
@@ -516,7 +540,7 @@ def test_importers_give_the_native_windows(tmp_path: Path, fmt: str) -> None:
     else:
         path = tmp_path / "lerobot"
         write_lerobot_v21(path, eps)
-    imported = list(import_episodes(fmt, str(path)))
+    imported = list(import_episodes(fmt, str(path), **({"libero_orient": False} if fmt == "hdf5" else {})))
     if fmt == "hdf5":
         imported = imported[::-1]  # the test file stores eps[k] as demo_{10, 2, 0}[k]; demos import in numeric order
     spec = WindowSpec(

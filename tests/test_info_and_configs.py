@@ -339,3 +339,65 @@ def test_roofline_floor_by_card():
     assert roofline_ms(1e9, 3.35e9, "H100") == pytest.approx(1.0)  # memory bound
     assert roofline_ms(1e9, 4.8e9, "NVIDIA H200") == pytest.approx(1.0)
     assert roofline_ms(1.0, 1.0, "cpu") is None and peak_flops("cpu") is None
+
+
+def test_task_configs_follow_the_official_task_yamls():
+    """LIBERO-10 / ToolHang / UMI: the official per-task data settings, the two-stage switch, and
+    unknown config args refused (they were silently ignored)."""
+    from uva_jax.training.inputs import augment_config
+
+    lib = load_config("configs/uva_libero10.py")
+    aug = augment_config(lib.data)
+    assert aug.crop == 0 and aug.blur_p == 0 and aug.color_jitter == (0.2, 0.2, 0.2, 0.05)  # ColorJitter only
+    assert tuple(lib.data.action_norm_dims) == (0, 1, 2)  # position only, rot6d / gripper identity
+    th = load_config("configs/uva_toolhang.py")
+    assert augment_config(th.data) is None and tuple(th.data.action_norm_dims) == (0, 1, 2)  # data_aug: false
+    umi = load_config("configs/uva_umi.py")
+    aug = augment_config(umi.data)
+    assert (aug.crop, aug.crop_p, aug.color_jitter, aug.color_jitter_p) == (208, 0.5, (0.3, 0.4, 0.5, 0.08), 0.8)
+    assert tuple(umi.data.action_norm_dims) == ()  # normalizer_type: none
+    assert load_config("configs/uva_pusht.py:paper").data.action_norm_dims is None  # all dims
+    for name in ("uva_libero10", "uva_toolhang", "uva_umi"):
+        s1 = model_config(load_config(f"configs/{name}.py:tiny,stage=1"))
+        assert s1.modes == ("video",) and not s1.predict_action
+        with pytest.raises(ValueError, match="unknown config arg"):
+            load_config(f"configs/{name}.py:tiny,history=8")
+    s1 = model_config(load_config("configs/uva_umi.py:tiny,stage=1"))  # official stage 1: no proprio
+    assert s1.proprio_dim == 0 and s1.proprio_pred_dim == 0
+    assert model_config(load_config("configs/uva_umi.py:tiny,stage=2")).proprio_dim == 16
+
+
+def test_action_normaliser_on_some_dims_only():
+    """The official robomimic / LIBERO absolute-action normaliser: position min-max to [-1, 1],
+    the other dims unchanged; () = identity (UMI)."""
+    from uva_jax.training.inputs import normalizers_from_stats
+
+    lo, hi = np.array([0.0, -1.0, 2.0, -1.0, 0.5]), np.array([2.0, 1.0, 6.0, 1.0, 0.5])
+    stats = {"actions": {"min": lo.tolist(), "max": hi.tolist()}}
+    x = np.array([[1.0, 0.0, 6.0, 0.3, 0.5]], np.float32)
+    full = normalizers_from_stats(stats)["action"]
+    pos = normalizers_from_stats(stats, (0, 1, 2))["action"]
+    none = normalizers_from_stats(stats, ())["action"]
+    np.testing.assert_allclose(pos.normalize(x), [[0.0, 0.0, 1.0, 0.3, 0.5]], atol=1e-6)
+    np.testing.assert_allclose(pos.normalize(x)[:, :3], full.normalize(x)[:, :3])
+    np.testing.assert_array_equal(none.normalize(x), x)
+    np.testing.assert_allclose(pos.unnormalize(pos.normalize(x)), x, atol=1e-6)
+    with pytest.raises(ValueError, match="action_norm_dims"):
+        normalizers_from_stats(stats, (0, 7))
+
+
+def test_color_jitter_probability():
+    from uva_jax.data.transforms import AugmentConfig, augment_clip
+
+    clip = np.random.default_rng(0).integers(0, 256, (2, 8, 8, 3), dtype=np.uint8)
+    base = dict(crop=0, blur_p=0.0, color_jitter=(0.4, 0.4, 0.4, 0.1))
+    never = [augment_clip(clip, np.random.default_rng(s), AugmentConfig(**base, color_jitter_p=0.0)) for s in range(8)]
+    assert all(np.array_equal(c, clip) for c in never)
+    some = [augment_clip(clip, np.random.default_rng(s), AugmentConfig(**base, color_jitter_p=0.5)) for s in range(40)]
+    changed = sum(not np.array_equal(c, clip) for c in some)
+    assert 8 < changed < 32, changed
+    always = AugmentConfig(**base)  # p = 1: the stream of a config without p is unchanged
+    np.testing.assert_array_equal(
+        augment_clip(clip, np.random.default_rng(3), always),
+        augment_clip(clip, np.random.default_rng(3), AugmentConfig(**base, color_jitter_p=1.0)),
+    )

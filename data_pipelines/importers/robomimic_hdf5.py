@@ -32,7 +32,9 @@ from data_pipelines.importers import DataError, Episode, emit_episodes, guard
 
 ROBOMIMIC_STATE_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 LIBERO_STATE_KEYS = ("ee_pos", "ee_ori", "gripper_states")
-IMAGE_KEY_CANDIDATES = ("agentview_image", "agentview_rgb")
+# third-person cameras first (the official LIBERO / robomimic configs: agentview; ToolHang: sideview)
+IMAGE_KEY_CANDIDATES = ("agentview_image", "agentview_rgb", "sideview_image")
+WRIST_KEY_MARKERS = ("eye_in_hand", "wrist")
 
 
 def language_from_filename(path: str | os.PathLike[str]) -> str:
@@ -59,7 +61,7 @@ def iter_episodes(
     state_keys: Sequence[str] | None = None,
     language: str | None = None,
     language_from_name: bool = True,
-    libero_orient: bool = False,
+    libero_orient: bool | None = None,
     rot90_k: int = 0,
     flip_w: bool = False,
     demos: Sequence[str] | None = None,
@@ -72,13 +74,17 @@ def iter_episodes(
 
     Args:
         path: the ``.hdf5`` file.
-        image_key: obs key of the camera (default: ``agentview_image`` or ``agentview_rgb``, whichever exists).
+        image_key: obs key of the camera (default: ``agentview_image``, ``agentview_rgb`` or
+            ``sideview_image``, whichever exists, else the first image key that is not a wrist /
+            eye-in-hand camera).
         action_key: dataset of actions in each demo; if no demo has it the file is action-free.
         state_keys: low-dim obs keys concatenated into ``state``; default the robomimic or LIBERO eef/gripper keys
             when all present, else no state. Pass ``()`` for none.
         language: instruction for every demo (overrides the file's ``problem_info`` and the file name).
         language_from_name: fall back to :func:`language_from_filename` when the file has no instruction.
-        libero_orient: shortcut for ``rot90_k=2, flip_w=True``.
+        libero_orient: shortcut for ``rot90_k=2, flip_w=True`` (a vertical flip: raw LIBERO frames
+            are stored upside down, and the official dataset flips them). ``None`` (default): on
+            for LIBERO files (a ``problem_info`` attribute or ``agentview_rgb`` frames), off else.
         rot90_k, flip_w: image re-orientation, applied in that order.
         demos: demo group names to read (default all ``demo_*`` in numeric order).
         drop_actions, skip_bad, allow_nan, min_length: see :mod:`data_pipelines.importers`.
@@ -88,8 +94,6 @@ def iter_episodes(
     source = os.fspath(path)
     if not os.path.isfile(source):
         raise DataError("file not found", source=source, field="<file>")
-    if libero_orient:
-        rot90_k, flip_w = 2, True
     f = guard(lambda: h5py.File(source, "r"), source=source, field="<file>")
     with f:
         if "data" not in f:
@@ -115,12 +119,19 @@ def iter_episodes(
         cam = image_key
         if cam is None:
             cam = next((k for k in IMAGE_KEY_CANDIDATES if k in obs0), None)
+            images = [k for k in obs0 if getattr(obs0[k], "ndim", 0) == 4]
             if cam is None:
-                cam = next((k for k in obs0 if getattr(obs0[k], "ndim", 0) == 4), None)
+                cam = next((k for k in images if not any(m in k for m in WRIST_KEY_MARKERS)), None)
+            if cam is None:
+                cam = next(iter(images), None)
             if cam is None:
                 raise DataError(
                     "no image key found in obs (pass image_key=)", source=source, episode=names[0], field="frames"
                 )
+        if libero_orient is None:
+            libero_orient = "problem_info" in data.attrs or cam == "agentview_rgb"
+        if libero_orient:
+            rot90_k, flip_w = 2, True
         if state_keys is None:
             state_keys = next(
                 (ks for ks in (ROBOMIMIC_STATE_KEYS, LIBERO_STATE_KEYS) if all(k in obs0 for k in ks)), ()

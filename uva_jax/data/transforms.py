@@ -63,6 +63,7 @@ class AugmentConfig:
     blur_sigma: tuple[float, float] = (0.1, 2.0)
     blur_p: float = 0.5
     color_jitter: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # brightness, contrast, saturation, hue
+    color_jitter_p: float = 1.0  # probability of the jitter per clip (UMI's kornia pipeline: 0.8)
 
 
 def _resize_bilinear(x: np.ndarray, h: int, w: int) -> np.ndarray:
@@ -128,7 +129,8 @@ def augment_clip(frames: np.ndarray, rng: np.random.Generator, cfg: AugmentConfi
     if cfg.blur_kernel and rng.random() < cfg.blur_p:
         x = _gaussian_blur(x, cfg.blur_kernel, float(rng.uniform(*cfg.blur_sigma)))
     b, c, s, hue = cfg.color_jitter
-    if any(cfg.color_jitter):
+    # the extra draw only when p < 1, so the streams of configs without it stay as they were
+    if any(cfg.color_jitter) and (cfg.color_jitter_p >= 1.0 or rng.random() < cfg.color_jitter_p):
         for op in rng.permutation(4):
             if op == 0 and b:
                 x = x * rng.uniform(max(0.0, 1 - b), 1 + b)

@@ -4,7 +4,7 @@ the normalizers (the dataset's norm_stats.json, saved with checkpoints), and a f
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import jax
@@ -21,10 +21,33 @@ from uva_jax.data.windows import WindowSpec
 HOST_ONLY_KEYS = ("episode_index", "window_start")  # kept on the host for error messages
 
 
-def normalizers_from_stats(stats: Mapping[str, Any]) -> dict[str, MinMaxNormalizer]:
+def normalizers_from_stats(
+    stats: Mapping[str, Any], action_dims: Sequence[int] | None = None
+) -> dict[str, MinMaxNormalizer]:
+    """Min-max normalisers (to [-1, 1]) from a dataset's ``norm_stats.json``.
+
+    ``action_dims``: the action dimensions that are normalised; the others pass through unchanged
+    (scale 1, offset 0). ``None`` = all (PushT); ``(0, 1, 2)`` = position only, as the official
+    robomimic / LIBERO absolute-action normaliser (rot6d and gripper identity); ``()`` = none (UMI).
+    """
     out = {}
     if "actions" in stats:
-        out["action"] = MinMaxNormalizer.from_min_max(stats["actions"]["min"], stats["actions"]["max"])
+        norm = MinMaxNormalizer.from_min_max(stats["actions"]["min"], stats["actions"]["max"])
+        if action_dims is not None:
+            n = norm.scale.shape[-1]
+            bad = [d for d in action_dims if not 0 <= int(d) < n]
+            if bad:
+                raise ValueError(
+                    f"data.action_norm_dims {list(action_dims)}: dims {bad} out of range for {n}-d actions"
+                )
+            keep = np.zeros(n, bool)
+            keep[[int(d) for d in action_dims]] = True
+            norm = dataclasses.replace(
+                norm,
+                scale=np.where(keep, norm.scale, 1.0).astype(np.float32),
+                offset=np.where(keep, norm.offset, 0.0).astype(np.float32),
+            )
+        out["action"] = norm
     if "agent_pos" in stats:
         out["agent_pos"] = MinMaxNormalizer.from_min_max(stats["agent_pos"]["min"], stats["agent_pos"]["max"])
     return out
@@ -96,7 +119,8 @@ def build_inputs(cfg: Any, model_cfg: UVAConfig, *, global_batch: int, seed: int
     spec = WindowSpec.from_configs(cfg.data, model_cfg)
     srcs = _sources(cfg.data)
     first = open_dataset(srcs[0][0], "train")
-    norms = normalizers_from_stats(first.norm_stats)
+    dims = cfg.data.get("action_norm_dims", None)
+    norms = normalizers_from_stats(first.norm_stats, None if dims is None else tuple(dims))
     if "action" not in norms and model_cfg.predict_action:
         raise DataError(
             "dataset has no action statistics but the model predicts actions", source=srcs[0][0], field="actions"
