@@ -5,8 +5,8 @@ Variants: ``paper`` (default, official shapes; vision only as the official defau
 
 Data as the official ``task/toolhang.yaml``: no augmentation (``data_aug: false``), the action
 normaliser on position only (rot6d and gripper pass through), the ``sideview_image`` camera (the
-importer's default for ToolHang files). Still needed from the user: absolute 10-d actions
-(position, rot6d, gripper; robomimic's ``*_abs`` datasets converted to rot6d).
+importer's default for ToolHang files). Actions: absolute 10-d (position, rot6d, gripper), i.e.
+robomimic's ``image_abs`` dataset imported with ``import_episodes("hdf5", path, abs_rot6d=True)``.
 """
 
 from __future__ import annotations

@@ -185,6 +185,30 @@ def test_hdf5_default_camera_is_not_the_wrist(tmp_path: Path) -> None:
     np.testing.assert_array_equal(next(iter(import_episodes("hdf5", p)))["frames"], eps[0]["frames"])
 
 
+def test_hdf5_absolute_actions_to_rot6d(tmp_path: Path) -> None:
+    """robomimic ``*_abs`` actions [pos, axis-angle, gripper] -> the official 10-d [pos, rot6d, gripper]."""
+    import h5py
+
+    from uva_jax.data.rotations import abs_actions_to_rot6d
+
+    eps = synth()
+    rng = np.random.default_rng(1)
+    p = tmp_path / "abs.hdf5"
+    acts = [rng.uniform(-1, 1, (len(e["frames"]), 7)) for e in eps]
+    with h5py.File(p, "w") as f:
+        for k, e in enumerate(eps):
+            f.create_dataset(f"data/demo_{k}/actions", data=acts[k])
+            f.create_dataset(f"data/demo_{k}/obs/agentview_image", data=e["frames"])
+    got = list(import_episodes("hdf5", p, abs_rot6d=True))
+    assert got[0]["actions"].shape == (len(eps[0]["frames"]), 10)
+    np.testing.assert_allclose(got[1]["actions"], abs_actions_to_rot6d(acts[1]), rtol=1e-6)
+    with h5py.File(p, "a") as f:
+        del f["data/demo_0/actions"]
+        f.create_dataset("data/demo_0/actions", data=acts[0][:, :6])
+    with pytest.raises(DataError, match="episode demo_0: field 'actions': absolute actions must be 7-d"):
+        list(import_episodes("hdf5", p, abs_rot6d=True))
+
+
 def test_hdf5_bad_inputs(tmp_path: Path) -> None:
     import h5py
 

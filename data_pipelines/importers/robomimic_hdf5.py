@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from data_pipelines.importers import DataError, Episode, emit_episodes, guard
+from uva_jax.data.rotations import abs_actions_to_rot6d
 
 ROBOMIMIC_STATE_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 LIBERO_STATE_KEYS = ("ee_pos", "ee_ori", "gripper_states")
@@ -65,6 +66,7 @@ def iter_episodes(
     rot90_k: int = 0,
     flip_w: bool = False,
     demos: Sequence[str] | None = None,
+    abs_rot6d: bool = False,
     drop_actions: bool = False,
     skip_bad: bool = False,
     allow_nan: bool = False,
@@ -87,6 +89,10 @@ def iter_episodes(
             for LIBERO files (a ``problem_info`` attribute or ``agentview_rgb`` frames), off else.
         rot90_k, flip_w: image re-orientation, applied in that order.
         demos: demo group names to read (default all ``demo_*`` in numeric order).
+        abs_rot6d: the actions are absolute ``[pos, axis-angle, gripper]`` (7-d, or 14-d dual arm;
+            robomimic's ``*_abs`` datasets): store them as the official ``[pos, rot6d, gripper]``
+            (10-d / 20-d), the layout the ToolHang / LIBERO configs train on
+            (:func:`uva_jax.data.rotations.abs_actions_to_rot6d`).
         drop_actions, skip_bad, allow_nan, min_length: see :mod:`data_pipelines.importers`.
     """
     import h5py
@@ -158,6 +164,11 @@ def iter_episodes(
                 ep: Episode = {"episode_id": name, "frames": frames}
                 if has_actions and not drop_actions:
                     ep["actions"] = read(action_key, "actions")
+                    if abs_rot6d:
+                        try:
+                            ep["actions"] = abs_actions_to_rot6d(ep["actions"])
+                        except ValueError as e:
+                            raise DataError(str(e), source=source, episode=name, field="actions") from e
                 if state_keys:
                     parts = []
                     for k in state_keys:
