@@ -161,6 +161,8 @@ def data(**kw) -> mlc.ConfigDict:
         # action dims min-max normalised (None = all; the others pass through): the official
         # robomimic / LIBERO absolute-action normaliser is position only (0, 1, 2), UMI's none ()
         action_norm_dims=None,
+        # language-conditioned models: .npz / .json of {instruction: (text_dim,) feature}
+        text_features="",
         # DP's max_train_episodes: train on a seeded subset of the train split (0 = all episodes)
         max_train_episodes=0,
         train_subset_seed=42,

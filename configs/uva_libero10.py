@@ -6,9 +6,10 @@ two-stage recipe (``train_uva_libero10.sh``: video-only from MAR-B, then joint).
 Data as the official ``task/libero10.yaml``: per-clip ColorJitter(0.2, 0.2, 0.2, 0.05) only (no
 crop or blur), the action normaliser on position only (rot6d and gripper pass through). The
 importer (``import_episodes("hdf5", ...)``) flips raw LIBERO frames upright as the official dataset
-does. Still needed from the user: absolute 10-d actions (the official replays LIBERO's delta
-actions in the simulator and converts the rotation to rot6d) and a 512-d CLIP text feature per
-episode (see docs/FIDELITY.md, "Not implemented yet").
+does. Text: ``--config.data.text_features=FILE`` (``{instruction: 512-d CLIP text feature}``,
+computed offline; ``uva_jax/data/text_features.py``). Still needed from the user: absolute 10-d
+actions (the official replays LIBERO's delta actions in the simulator and converts the rotation to
+rot6d; see docs/FIDELITY.md, "Not implemented yet").
 """
 
 from __future__ import annotations

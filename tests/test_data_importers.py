@@ -151,6 +151,8 @@ def test_hdf5_libero_roundtrip(tmp_path: Path) -> None:
         np.testing.assert_array_equal(g["actions"], e["actions"])
         np.testing.assert_array_equal(g["state"], e["state"])
         assert g["language"] == "turn on the stove"
+    official = list(import_episodes("hdf5", p, official_language=True))
+    assert {g["language"] for g in official} == {"KITCHEN SCENE3 turn on the stove"}  # as the official CLIP input
     # LIBERO frames (agentview_rgb) are stored upside down: by default flipped as the official dataset
     flipped = list(import_episodes("hdf5", p))
     np.testing.assert_array_equal(flipped[0]["frames"], np.rot90(eps[2]["frames"], 2, axes=(1, 2))[:, :, ::-1])

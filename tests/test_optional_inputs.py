@@ -61,3 +61,56 @@ def test_dropout_only_with_a_training_key():
     np.testing.assert_array_equal(eval1, eval2)  # no attention dropout at eval (unlike timm 0.9.7)
     train1, train2 = net.trunk(inp, jax.random.key(5)), net.trunk(inp, jax.random.key(6))
     assert float(jnp.abs(train1 - eval1).max()) > 1e-4 and float(jnp.abs(train1 - train2).max()) > 1e-4
+
+
+def test_libero_windows_carry_the_instructions_text_features(tmp_path):
+    """A language-conditioned config trains from a dataset + a feature file: every window gets the
+    feature of its episode's instruction; missing settings / instructions are clear errors."""
+    import pytest
+
+    from data_pipelines.writer import write_dataset
+    from uva_jax.data.episodes import DataError
+    from uva_jax.data.loader import WindowSource
+    from uva_jax.data.storage import open_dataset
+    from uva_jax.training.inputs import build_inputs, device_batch
+
+    rng = np.random.default_rng(0)
+    langs = ["turn on the stove", "open the drawer"]
+    eps = [
+        {
+            "frames": rng.integers(0, 256, (20, 32, 32, 3), dtype=np.uint8),
+            "actions": rng.uniform(-1, 1, (20, 10)).astype(np.float32),
+            "language": langs[i % 2],
+            "episode_id": f"ep{i}",
+        }
+        for i in range(6)
+    ]
+    write_dataset(eps, tmp_path / "d", metadata={"task": "libero10"}, val_ratio=0.2)
+    cfg = load_config(str(ROOT / "configs/uva_libero10.py:tiny"))
+    cfg.data.update(horizon=8, pad_before=1, pad_after=1, frame_stride=2, frame_offset=1, n_obs_steps=4)
+    cfg.data.path = str(tmp_path / "d")
+    m = model_config(cfg)
+    with pytest.raises(DataError, match="data.text_features"):
+        build_inputs(cfg, m, global_batch=4, seed=0)
+    feats = {s: rng.normal(size=m.text_dim).astype(np.float32) for s in langs}
+    np.savez(tmp_path / "clip.npz", **feats)
+    cfg.data.text_features = str(tmp_path / "clip.npz")
+    inputs = build_inputs(cfg, m, global_batch=4, seed=0)
+    batch, host = device_batch(next(iter(inputs.loader)))
+    train = open_dataset(tmp_path / "d", "train")
+    assert batch["text"].shape == (4, m.text_dim)
+    for t, e in zip(batch["text"], host["episode_index"], strict=True):
+        np.testing.assert_array_equal(t, feats[train[int(e)]["language"]])
+    val = inputs.val_sources[0]
+    np.testing.assert_array_equal(val[0]["text"], feats[val.episodes[int(val.index[0][0])]["language"]])
+    model = UVA(m)
+    loss, _ = jax.jit(model.compute_loss)(model.init(jax.random.key(0)), batch, jax.random.key(1))
+    assert np.isfinite(float(loss))
+    src = WindowSource(train, inputs.spec, {}, act_dim=10, text_features={langs[0]: feats[langs[0]]})
+    other = next(i for i in range(len(src)) if train[int(src.index[i][0])]["language"] == langs[1])
+    with pytest.raises(DataError, match="no text feature for instruction 'open the drawer'"):
+        src[other]
+    np.savez(tmp_path / "bad.npz", **{langs[0]: np.zeros(3, np.float32)})
+    cfg.data.text_features = str(tmp_path / "bad.npz")
+    with pytest.raises(DataError, match=r"expected \(16,\)"):
+        build_inputs(cfg, m, global_batch=4, seed=0)

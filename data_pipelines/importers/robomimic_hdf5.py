@@ -49,6 +49,14 @@ def language_from_filename(path: str | os.PathLike[str]) -> str:
     return " ".join(w for w in words if w)
 
 
+def official_libero_language(path: str | os.PathLike[str]) -> str:
+    """The instruction string the official LIBERO dataset and runner give CLIP: the file name without
+    ``_demo.hdf5``, underscores as spaces, the scene prefix kept (``"KITCHEN SCENE3 turn on the stove"``)."""
+    stem = os.path.basename(os.fspath(path))
+    stem = re.sub(r"(_demo)?(\.hdf5|\.h5)$", "", stem)
+    return " ".join(stem.split("_"))
+
+
 def _demo_index(name: str) -> int:
     m = re.fullmatch(r"demo_(\d+)", name)
     return int(m.group(1)) if m else -1
@@ -62,6 +70,7 @@ def iter_episodes(
     state_keys: Sequence[str] | None = None,
     language: str | None = None,
     language_from_name: bool = True,
+    official_language: bool = False,
     libero_orient: bool | None = None,
     rot90_k: int = 0,
     flip_w: bool = False,
@@ -84,6 +93,9 @@ def iter_episodes(
             when all present, else no state. Pass ``()`` for none.
         language: instruction for every demo (overrides the file's ``problem_info`` and the file name).
         language_from_name: fall back to :func:`language_from_filename` when the file has no instruction.
+        official_language: use :func:`official_libero_language` (the string the official LIBERO
+            code encodes with CLIP, scene prefix kept) instead of ``problem_info``; needed to compute
+            text features that match an official checkpoint.
         libero_orient: shortcut for ``rot90_k=2, flip_w=True`` (a vertical flip: raw LIBERO frames
             are stored upside down, and the official dataset flips them). ``None`` (default): on
             for LIBERO files (a ``problem_info`` attribute or ``agentview_rgb`` frames), off else.
@@ -106,6 +118,8 @@ def iter_episodes(
             raise DataError("no 'data' group", source=source, field="data")
         data = f["data"]
         lang = language
+        if lang is None and official_language:
+            lang = official_libero_language(source)
         if lang is None and "problem_info" in data.attrs:
             raw = data.attrs["problem_info"]
             raw = raw.decode() if isinstance(raw, bytes) else str(raw)

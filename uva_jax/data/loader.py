@@ -18,6 +18,7 @@ from typing import Any
 import grain
 import numpy as np
 
+from uva_jax.data.text_features import episode_text
 from uva_jax.data.transforms import AugmentConfig, MinMaxNormalizer, augment_clip
 from uva_jax.data.windows import WindowSpec, extract_window, window_starts
 
@@ -38,11 +39,19 @@ class LoaderConfig:
 class WindowSource:
     """Random access over all windows of an episode source (``__len__``/``__getitem__``)."""
 
-    def __init__(self, episodes: Any, spec: WindowSpec, normalizers: Mapping[str, MinMaxNormalizer], act_dim: int):
+    def __init__(
+        self,
+        episodes: Any,
+        spec: WindowSpec,
+        normalizers: Mapping[str, MinMaxNormalizer],
+        act_dim: int,
+        text_features: Mapping[str, np.ndarray] | None = None,
+    ):
         self.episodes = episodes
         self.spec = spec
         self.normalizers = dict(normalizers)
         self.act_dim = act_dim
+        self.text_features = text_features  # {instruction: feature}: windows get ``text``
         if hasattr(episodes, "lengths"):
             lengths = list(episodes.lengths)
         else:
@@ -87,6 +96,9 @@ class WindowSource:
             w["actions"] = np.zeros((self.spec.n_actions, self.act_dim), np.float32)
         if "agent_pos" in w and "agent_pos" in self.normalizers:
             w["agent_pos"] = self.normalizers["agent_pos"].normalize(w["agent_pos"])
+        if self.text_features is not None:
+            ep = self._episode(int(e))
+            w["text"] = episode_text(self.text_features, ep, source=str(getattr(self.episodes, "path", "?")))
         w["episode_index"] = np.int64(e)
         w["window_start"] = np.int64(start)
         return w

@@ -15,6 +15,7 @@ from uva_jax.data.episodes import DataError
 from uva_jax.data.latent_cache import CachedEpisodes, LatentCache
 from uva_jax.data.loader import LoaderConfig, WindowSource, make_loader
 from uva_jax.data.storage import EpisodeSubset, downsample_indices, open_dataset
+from uva_jax.data.text_features import load_text_features
 from uva_jax.data.transforms import AugmentConfig, MinMaxNormalizer
 from uva_jax.data.windows import WindowSpec
 
@@ -132,20 +133,32 @@ def build_inputs(cfg: Any, model_cfg: UVAConfig, *, global_batch: int, seed: int
             source=srcs[0][0],
             field="agent_pos",
         )
+    text = None
+    if getattr(model_cfg, "text_dim", 0) > 0:
+        fn = cfg.data.get("text_features", "")
+        if not fn:
+            raise DataError(
+                f"the model conditions on text (model.text_dim={model_cfg.text_dim}) but data.text_features is "
+                "not set: give a .npz / .json of one feature per instruction (the official code uses CLIP "
+                "ViT-B/32 text features; see uva_jax/data/text_features.py)",
+                source=srcs[0][0],
+                field="text_features",
+            )
+        text = load_text_features(fn, model_cfg.text_dim)
     train_sources, val_sources, weights = [], [], []
     for path, weight, cache in srcs:
         eps = first if path == srcs[0][0] else open_dataset(path, "train")
         if cache:
             eps = CachedEpisodes(eps, LatentCache(cache), seed=seed)
         eps = select_train_episodes(eps, cfg.data)
-        train_sources.append(WindowSource(eps, spec, norms, act_dim=model_cfg.act_dim))
+        train_sources.append(WindowSource(eps, spec, norms, act_dim=model_cfg.act_dim, text_features=text))
         weights.append(weight)
         try:
             val = open_dataset(path, cfg.data.get("val_split", "val"))
             if len(val):
                 if cache and cfg.data.get("val_latent_cache", ""):
                     val = CachedEpisodes(val, LatentCache(cfg.data.val_latent_cache), seed=seed)
-                val_sources.append(WindowSource(val, spec, norms, act_dim=model_cfg.act_dim))
+                val_sources.append(WindowSource(val, spec, norms, act_dim=model_cfg.act_dim, text_features=text))
         except DataError:
             pass
     n_proc = jax.process_count()
