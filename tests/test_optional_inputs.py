@@ -114,3 +114,14 @@ def test_libero_windows_carry_the_instructions_text_features(tmp_path):
     cfg.data.text_features = str(tmp_path / "bad.npz")
     with pytest.raises(DataError, match=r"expected \(16,\)"):
         build_inputs(cfg, m, global_batch=4, seed=0)
+
+
+def test_umi_training_from_a_dataset_says_what_is_missing(tmp_path):
+    import pytest
+
+    from uva_jax.training.inputs import build_inputs
+
+    cfg = load_config(str(ROOT / "configs/uva_umi.py:tiny"))
+    cfg.data.path = str(tmp_path / "nowhere")
+    with pytest.raises(NotImplementedError, match="proprio_target"):
+        build_inputs(cfg, model_config(cfg), global_batch=2, seed=0)

@@ -117,6 +117,13 @@ def select_train_episodes(episodes: Any, data_cfg: Any) -> Any:
 
 
 def build_inputs(cfg: Any, model_cfg: UVAConfig, *, global_batch: int, seed: int) -> Inputs:
+    if getattr(model_cfg, "proprio_dim", 0) > 0 or getattr(model_cfg, "proprio_pred_dim", 0) > 0:
+        raise NotImplementedError(
+            f"the model reads UMI-style proprioception (model.proprio_dim={model_cfg.proprio_dim}, "
+            f"proprio_pred_dim={model_cfg.proprio_pred_dim}), but the window loader does not build 'proprio' / "
+            "'proprio_target' (UMI's relative eef-pose processing is not implemented; docs/FIDELITY.md). "
+            "Feed such batches through UVA.compute_loss directly, or train with ,stage=1 (video only)"
+        )
     spec = WindowSpec.from_configs(cfg.data, model_cfg)
     srcs = _sources(cfg.data)
     first = open_dataset(srcs[0][0], "train")
