@@ -37,6 +37,10 @@ def parse_arg(arg: str | None, **defaults):
             variant = part
         else:
             raise ValueError(f"config arg {arg!r}: more than one variant ({variant!r}, {part!r})")
+    unknown = sorted(set(out) - set(defaults))
+    if unknown:
+        accepted = ", ".join(["VARIANT", *(f"{k}=" for k in defaults)])
+        raise ValueError(f"config arg {arg!r}: unknown key(s) {unknown} (accepted: {accepted})")
     out["variant"] = variant
     return mlc.ConfigDict(out)
 
@@ -303,12 +307,10 @@ def experiment(
     """Top-level config: ``task``, ``variant``, ``seed``, ``data`` and ``model = variants[variant]()``.
 
     Arg: ``VARIANT[,stage=0|1|2]`` (the official two-stage recipe, :func:`apply_stage`; ``stage1_model``
-    holds model fields that stage 1 also resets, e.g. UMI's proprioception). Other keys are refused.
+    holds model fields that stage 1 also resets, e.g. UMI's proprioception). Other keys are refused
+    (:func:`parse_arg`).
     """
     a = parse_arg(arg, stage=0)
-    unknown = sorted(set(a) - {"variant", "stage"})
-    if unknown:
-        raise ValueError(f"{name}: unknown config arg(s) {unknown} (accepted: VARIANT, stage=0|1|2)")
     variant = a.variant or default
     if variant not in variants:
         raise ValueError(f"{name}: unknown variant {variant!r} ({'|'.join(variants)})")

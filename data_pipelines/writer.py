@@ -24,7 +24,7 @@ import numpy as np
 from uva_jax.data import storage
 from uva_jax.data.episodes import DataError, Episode, validate_episode
 
-WRITER_VERSION = "1.0.0"
+WRITER_VERSION = "1.1.0"  # 1.1: the split is drawn as get_val_mask (rng.choice)
 STAT_FIELDS = ("actions", "agent_pos")
 
 
@@ -249,6 +249,7 @@ def write_dataset(
             "frame_encoding": "raw uint8 RGB, zlib-compressed tf.train.Example bytes",
             "frame_shape": frames[1:],
             "split_seed": int(seed),
+            "split_method": "get_val_mask",  # default_rng(seed).choice(n, n_val, replace=False)
             "val_ratio": float(val_ratio),
             "num_episodes": n,
             "splits": {s: {"episodes": counts[s], "steps": int(steps[s])} for s in storage.SPLITS},

@@ -157,6 +157,10 @@ def test_hdf5_libero_roundtrip(tmp_path: Path) -> None:
     flipped = list(import_episodes("hdf5", p))
     np.testing.assert_array_equal(flipped[0]["frames"], np.rot90(eps[2]["frames"], 2, axes=(1, 2))[:, :, ::-1])
     np.testing.assert_array_equal(flipped[0]["frames"], eps[2]["frames"][:, ::-1])  # = a vertical flip
+    own = list(import_episodes("hdf5", p, flip_w=True))  # an orientation of the caller's own wins
+    np.testing.assert_array_equal(own[0]["frames"], eps[2]["frames"][:, :, ::-1])
+    with pytest.raises(DataError, match="abs_rot6d=True needs absolute actions.*LIBERO"):
+        list(import_episodes("hdf5", p, abs_rot6d=True))
     p2 = tmp_path / "other.hdf5"
     write_hdf5(p2, eps[:2], problem_info={"language_instruction": "open the drawer"}, with_actions=False)
     got = list(import_episodes("hdf5", p2, state_keys=["ee_pos"]))
@@ -208,6 +212,10 @@ def test_hdf5_absolute_actions_to_rot6d(tmp_path: Path) -> None:
         del f["data/demo_0/actions"]
         f.create_dataset("data/demo_0/actions", data=acts[0][:, :6])
     with pytest.raises(DataError, match="episode demo_0: field 'actions': absolute actions must be 7-d"):
+        list(import_episodes("hdf5", p, abs_rot6d=True))
+    with h5py.File(p, "a") as f:  # robomimic's env_args name a delta controller
+        f["data"].attrs["env_args"] = json.dumps({"env_kwargs": {"controller_configs": {"control_delta": True}}})
+    with pytest.raises(DataError, match="control_delta is true"):
         list(import_episodes("hdf5", p, abs_rot6d=True))
 
 

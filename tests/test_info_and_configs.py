@@ -360,8 +360,13 @@ def test_task_configs_follow_the_official_task_yamls():
     for name in ("uva_libero10", "uva_toolhang", "uva_umi"):
         s1 = model_config(load_config(f"configs/{name}.py:tiny,stage=1"))
         assert s1.modes == ("video",) and not s1.predict_action
-        with pytest.raises(ValueError, match="unknown config arg"):
+        with pytest.raises(ValueError, match="unknown key"):
             load_config(f"configs/{name}.py:tiny,history=8")
+    for bad in ("configs/dp_pusht.py:paper,stage=1", "configs/uva_pusht.py:tiny,histroy=4", "configs/vae_pusht.py:x=1"):
+        with pytest.raises(ValueError, match="unknown key"):
+            load_config(bad)
+    # "None" on the command line resets a field (all action dims normalised again)
+    assert load_config("configs/uva_libero10.py", ["--config.data.action_norm_dims=None"]).data.action_norm_dims is None
     s1 = model_config(load_config("configs/uva_umi.py:tiny,stage=1"))  # official stage 1: no proprio
     assert s1.proprio_dim == 0 and s1.proprio_pred_dim == 0
     assert model_config(load_config("configs/uva_umi.py:tiny,stage=2")).proprio_dim == 16
@@ -401,3 +406,25 @@ def test_color_jitter_probability():
         augment_clip(clip, np.random.default_rng(3), always),
         augment_clip(clip, np.random.default_rng(3), AugmentConfig(**base, color_jitter_p=1.0)),
     )
+
+
+def test_resume_refuses_other_data_settings():
+    """A checkpoint trained on other normalisers / episode subset / augmentation does not resume
+    silently under the current config; one from before the new keys existed resumes."""
+    from uva_jax.training.trainer import check_resume_data
+
+    norms = {"action": {"scale": [1.0, 2.0], "offset": [0.0, -1.0], "input_min": [0, 0], "input_max": [2, 1]}}
+    aug = {"enabled": True, "crop": 91, "crop_p": 0.5, "blur_kernel": 5, "blur_sigma": [0.1, 2.0], "blur_p": 0.5}
+    old = {"normalizers": norms, "config": {"data": {"augment": aug}}}  # before max_train_episodes etc.
+    new_aug = dict(aug, color_jitter=[0.0, 0.0, 0.0, 0.0], color_jitter_p=1.0)
+    data = {"augment": new_aug, "max_train_episodes": 0, "train_subset_seed": 42}
+    cur = {"normalizers": norms, "config": {"data": data}}
+    check_resume_data(old, cur)  # same training data: fine
+    check_resume_data({}, cur)  # no meta: nothing to compare
+    with pytest.raises(ValueError, match="max_train_episodes: 0 -> 90"):
+        check_resume_data(old, {**cur, "config": {"data": {**cur["config"]["data"], "max_train_episodes": 90}}})
+    with pytest.raises(ValueError, match="augment.crop"):
+        check_resume_data(old, {**cur, "config": {"data": {**cur["config"]["data"], "augment": dict(new_aug, crop=0)}}})
+    other = {"action": dict(norms["action"], scale=[1.0, 1.0])}
+    with pytest.raises(ValueError, match="normalizers"):
+        check_resume_data(old, {**cur, "normalizers": other})

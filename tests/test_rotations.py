@@ -57,3 +57,10 @@ def test_abs_actions_to_rot6d_and_back():
         rot.abs_actions_to_rot6d(np.zeros((3, 6)))
     with pytest.raises(ValueError, match="10-d"):
         rot.rot6d_actions_to_abs(np.zeros((3, 7)))
+
+
+def test_degenerate_rot6d_gives_no_nan():
+    """As pytorch3d's normalize (norms clamped at 1e-12): zeros in, finite out, never NaN."""
+    r = rot.rot6d_to_matrix(np.zeros((2, 6)))
+    assert np.isfinite(r).all()
+    assert np.isfinite(rot.rot6d_actions_to_abs(np.zeros((1, 10)))).all()

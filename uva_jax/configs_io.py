@@ -54,6 +54,8 @@ def _parse_value(text: str, current: object) -> object:
         value = ast.literal_eval(text)
     except (ValueError, SyntaxError):
         value = text
+    if value is None:  # "None" resets any field (e.g. data.action_norm_dims=None: all dims)
+        return None
     if isinstance(current, float) and isinstance(value, int):
         value = float(value)
     if isinstance(current, tuple) and isinstance(value, list):

@@ -14,8 +14,12 @@ Demos are read in numeric order of ``k`` in ``demo_k`` (demo_2 before demo_10). 
 the order given, into ``state``. Language: the ``language`` option, else ``problem_info["language_instruction"]``,
 else derived from the file name the way the LIBERO file names encode it
 (``KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5`` -> ``"turn on the stove"``: leading upper-case scene tokens and the
-``_demo`` suffix dropped, underscores to spaces). LIBERO images are stored upside down; ``libero_orient=True`` applies
-what official UVA does (``rot90(k=2)`` over H, W then a flip along W), or use ``rot90_k`` / ``flip_w`` directly.
+``_demo`` suffix dropped, underscores to spaces; ``official_language=True``: the official string, scene kept).
+LIBERO images are stored upside down: for LIBERO files (``problem_info`` or ``agentview_rgb``) the importer applies
+what official UVA does (``rot90(k=2)`` over H, W then a flip along W, i.e. a vertical flip) unless the call gives an
+orientation (``libero_orient``, ``rot90_k`` / ``flip_w``). ``abs_rot6d=True`` stores absolute 7-d actions as the
+official 10-d ``[pos, rot6d, gripper]``; it refuses delta actions (LIBERO files, or ``env_args`` with a delta
+controller).
 """
 
 from __future__ import annotations
@@ -55,6 +59,18 @@ def official_libero_language(path: str | os.PathLike[str]) -> str:
     stem = os.path.basename(os.fspath(path))
     stem = re.sub(r"(_demo)?(\.hdf5|\.h5)$", "", stem)
     return " ".join(stem.split("_"))
+
+
+def _delta_controller(env_args: Any) -> bool:
+    """Whether robomimic's ``env_args`` attribute says the controller takes delta actions."""
+    if env_args is None:
+        return False
+    try:
+        args = json.loads(env_args.decode() if isinstance(env_args, bytes) else str(env_args))
+        ctrl = args.get("env_kwargs", {}).get("controller_configs", {})
+    except (ValueError, AttributeError):
+        return False
+    return bool(ctrl.get("control_delta", False)) if isinstance(ctrl, dict) else False
 
 
 def _demo_index(name: str) -> int:
@@ -148,10 +164,21 @@ def iter_episodes(
                 raise DataError(
                     "no image key found in obs (pass image_key=)", source=source, episode=names[0], field="frames"
                 )
-        if libero_orient is None:
-            libero_orient = "problem_info" in data.attrs or cam == "agentview_rgb"
+        is_libero = "problem_info" in data.attrs or cam == "agentview_rgb"
+        if libero_orient is None:  # auto, unless the caller gave an orientation of their own
+            libero_orient = not (rot90_k or flip_w) and is_libero
         if libero_orient:
             rot90_k, flip_w = 2, True
+        if abs_rot6d and has_actions and not drop_actions:
+            delta = _delta_controller(data.attrs.get("env_args"))
+            if delta or is_libero:
+                raise DataError(
+                    "abs_rot6d=True needs absolute actions; this file's are delta actions "
+                    + ("(LIBERO; the official code replays them in the simulator to get absolute ones)"
+                       if not delta else "(env_args: control_delta is true)"),
+                    source=source,
+                    field="actions",
+                )  # fmt: skip
         if state_keys is None:
             state_keys = next(
                 (ks for ks in (ROBOMIMIC_STATE_KEYS, LIBERO_STATE_KEYS) if all(k in obs0 for k in ks)), ()

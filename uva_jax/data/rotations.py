@@ -62,9 +62,10 @@ def rot6d_to_matrix(d6: np.ndarray) -> np.ndarray:
     """(..., 6) -> (..., 3, 3): Gram-Schmidt on the two rows, the third their cross product."""
     d6 = np.asarray(d6, np.float64)
     a1, a2 = d6[..., :3], d6[..., 3:]
-    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
+    # norms clamped at 1e-12 as pytorch3d's F.normalize: degenerate input gives zeros, never NaN
+    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-12)
     b2 = a2 - np.sum(b1 * a2, -1, keepdims=True) * b1
-    b2 = b2 / np.linalg.norm(b2, axis=-1, keepdims=True)
+    b2 = b2 / np.maximum(np.linalg.norm(b2, axis=-1, keepdims=True), 1e-12)
     return np.stack([b1, b2, np.cross(b1, b2)], -2)
 
 

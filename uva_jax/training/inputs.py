@@ -95,7 +95,11 @@ def augment_config(data_cfg: Any) -> AugmentConfig | None:
     if a is None or not a.get("enabled", True):
         return None
     names = {f.name for f in dataclasses.fields(AugmentConfig)}
-    return AugmentConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in a.items() if k in names})
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in a.items() if k in names}
+    for k, n in (("color_jitter", 4), ("blur_sigma", 2)):
+        if k in kw and (not isinstance(kw[k], tuple) or len(kw[k]) != n):
+            raise ValueError(f"data.augment.{k} must be a tuple of {n} numbers, got {kw[k]!r}")
+    return AugmentConfig(**kw)
 
 
 @dataclasses.dataclass
@@ -128,6 +132,8 @@ def build_inputs(cfg: Any, model_cfg: UVAConfig, *, global_batch: int, seed: int
     srcs = _sources(cfg.data)
     first = open_dataset(srcs[0][0], "train")
     dims = cfg.data.get("action_norm_dims", None)
+    if dims is not None and not isinstance(dims, (tuple, list)):
+        raise ValueError(f"data.action_norm_dims must be None (all dims) or a tuple of dims, got {dims!r}")
     norms = normalizers_from_stats(first.norm_stats, None if dims is None else tuple(dims))
     if "action" not in norms and model_cfg.predict_action:
         raise DataError(

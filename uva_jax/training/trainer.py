@@ -290,11 +290,52 @@ def train(
     with jax.set_mesh(setup.mesh):
         if resume:
             restored = ckpt.restore(state=setup.abstract_state(), data_iter=it)
+            check_resume_data(restored.meta, meta, wd / "checkpoints")
             state = restored.state
             log.warning("resumed from step %d (%s)", restored.step, wd / "checkpoints")
         summary = _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at)
     ckpt.close()
     return summary
+
+
+# data settings that change what a resumed run trains on; missing in an older checkpoint = this value
+_RESUME_DATA_KEYS = {"max_train_episodes": 0, "train_subset_seed": 42, "action_norm_dims": None}
+_NEUTRAL_AUGMENT = {"color_jitter": [0.0, 0.0, 0.0, 0.0], "color_jitter_p": 1.0}
+
+
+def check_resume_data(saved: dict[str, Any], meta: dict[str, Any], where: Any = "?") -> None:
+    """Refuse to resume when the checkpoint was trained on other normalisers, another episode subset
+    or another augmentation than the current config gives (the run would change silently)."""
+    if not saved:
+        return
+    problems = []
+    old_n, new_n = saved.get("normalizers"), meta.get("normalizers")
+    if old_n is not None and new_n is not None:
+        same = old_n.keys() == new_n.keys() and all(
+            np.allclose(np.asarray(old_n[k][f], np.float64), np.asarray(new_n[k][f], np.float64), rtol=1e-6, atol=1e-7)
+            for k in old_n
+            for f in ("scale", "offset")
+        )
+        if not same:
+            problems.append("normalizers (data.action_norm_dims or the dataset's statistics)")
+    old_d = (saved.get("config") or {}).get("data", {}) or {}
+    new_d = (meta.get("config") or {}).get("data", {}) or {}
+
+    def plain(v: Any) -> Any:
+        return [plain(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+    for k, default in _RESUME_DATA_KEYS.items():
+        if plain(old_d.get(k, default)) != plain(new_d.get(k, default)):
+            problems.append(f"data.{k}: {old_d.get(k, default)!r} -> {new_d.get(k, default)!r}")
+    old_a, new_a = old_d.get("augment") or {}, new_d.get("augment") or {}
+    for k in sorted(set(old_a) | set(new_a)):
+        if plain(old_a.get(k, _NEUTRAL_AUGMENT.get(k))) != plain(new_a.get(k, _NEUTRAL_AUGMENT.get(k))):
+            problems.append(f"data.augment.{k}: {old_a.get(k)!r} -> {new_a.get(k)!r}")
+    if problems:
+        raise ValueError(
+            f"cannot resume {where}: the checkpoint was trained with other data settings ({'; '.join(problems)}); "
+            "resume with the config it was saved with (config.json in the workdir) or start a new workdir"
+        )
 
 
 def _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at) -> dict[str, Any]:
