@@ -246,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--vae-config", default="configs/vae_pusht.py:tiny")
     p.add_argument("--vae-steps", type=int, default=400)
     p.add_argument("--uva-config", default="configs/uva_pusht.py:tiny")
-    p.add_argument("--uva-steps", type=int, default=1500)
+    p.add_argument("--uva-steps", type=int, default=1200)
     p.add_argument("--eval-episodes", type=int, default=8)
     p.add_argument("--eval-max-steps", type=int, default=200)
     p.add_argument("--video-clips", type=int, default=16)
