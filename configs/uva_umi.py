@@ -31,15 +31,7 @@ def get_config(arg: str | None = None):
         },
         stage1_model=dict(proprio_dim=0, proprio_steps=0, proprio_pred_dim=0),
         shift_action=False,
-        augment=dict(
-            enabled=True,
-            crop=208,
-            crop_p=0.5,
-            blur_kernel=5,
-            blur_sigma=(0.1, 2.0),
-            blur_p=0.5,
-            color_jitter=(0.3, 0.4, 0.5, 0.08),
-            color_jitter_p=0.8,
-        ),
+        # crop p 0.5 and blur 5 / sigma (0.1, 2) / p 0.5 are common.data()'s defaults, as in umi_lazy.yaml
+        augment=dict(crop=208, color_jitter=(0.3, 0.4, 0.5, 0.08), color_jitter_p=0.8),
         action_norm_dims=(),
     )

@@ -69,24 +69,24 @@ def rot6d_to_matrix(d6: np.ndarray) -> np.ndarray:
     return np.stack([b1, b2, np.cross(b1, b2)], -2)
 
 
+def _per_arm(actions: np.ndarray, width: int, rot: slice, convert, name: str, layout: str) -> np.ndarray:
+    """Apply ``convert`` to the rotation part ``rot`` of each ``width``-d arm block of ``actions``."""
+    a = np.asarray(actions, np.float64)
+    if a.shape[-1] not in (width, 2 * width):
+        raise ValueError(f"{name} actions must be {width}-d (or {2 * width}-d dual arm) {layout}; got {a.shape}")
+    arms = a.reshape(*a.shape[:-1], -1, width)
+    out = np.concatenate([arms[..., : rot.start], convert(arms[..., rot]), arms[..., rot.stop :]], -1)
+    return out.reshape(*a.shape[:-1], -1).astype(np.float32)
+
+
 def abs_actions_to_rot6d(actions: np.ndarray) -> np.ndarray:
     """(T, 7) ``[pos, axis-angle, gripper]`` -> (T, 10) ``[pos, rot6d, gripper]``; (T, 14) dual arm
     -> (T, 20)."""
-    a = np.asarray(actions, np.float64)
-    if a.shape[-1] not in (7, 14):
-        raise ValueError(f"absolute actions must be 7-d (or 14-d dual arm) [pos, axis-angle, gripper]; got {a.shape}")
-    arms = a.reshape(*a.shape[:-1], -1, 7)
-    rot = matrix_to_rot6d(axis_angle_to_matrix(arms[..., 3:6]))
-    out = np.concatenate([arms[..., :3], rot, arms[..., 6:]], -1)
-    return out.reshape(*a.shape[:-1], -1).astype(np.float32)
+    to6 = lambda r: matrix_to_rot6d(axis_angle_to_matrix(r))  # noqa: E731
+    return _per_arm(actions, 7, slice(3, 6), to6, "absolute", "[pos, axis-angle, gripper]")
 
 
 def rot6d_actions_to_abs(actions: np.ndarray) -> np.ndarray:
     """The inverse for a robot or simulator: (T, 10) -> (T, 7), (T, 20) -> (T, 14)."""
-    a = np.asarray(actions, np.float64)
-    if a.shape[-1] not in (10, 20):
-        raise ValueError(f"rot6d actions must be 10-d (or 20-d dual arm) [pos, rot6d, gripper]; got {a.shape}")
-    arms = a.reshape(*a.shape[:-1], -1, 10)
-    rot = matrix_to_axis_angle(rot6d_to_matrix(arms[..., 3:9]))
-    out = np.concatenate([arms[..., :3], rot, arms[..., 9:]], -1)
-    return out.reshape(*a.shape[:-1], -1).astype(np.float32)
+    to_aa = lambda r: matrix_to_axis_angle(rot6d_to_matrix(r))  # noqa: E731
+    return _per_arm(actions, 10, slice(3, 9), to_aa, "rot6d", "[pos, rot6d, gripper]")
