@@ -105,8 +105,12 @@ def rollout_evaluator(
         progress=False,
     )
 
+    cache: dict[int, Any] = {}  # one jitted policy per normalizer set: compiled once, not per evaluation
+
     def run(step: int, params: Any, normalizers: Mapping[str, Any]) -> dict[str, float]:
-        if is_dp:
+        if id(normalizers) in cache:
+            pol = cache[id(normalizers)][1]
+        elif is_dp:
             pol = dp_policy(model, normalizers["action"], normalizers.get("agent_pos"), num_steps=num_steps)
         else:
             pol = uva_policy(
@@ -117,6 +121,7 @@ def rollout_evaluator(
                 frame_offset=int(data_cfg["frame_offset"]),
                 num_steps=num_steps,
             )
+        cache[id(normalizers)] = (normalizers, pol)  # the normalizers kept alive: their id stays theirs
         res = evaluate(backend, pol, params, init, jax.random.key(step), seeds=seeds, goals=goals, config=rc)
         if out_dir:
             res.write(f"{out_dir}/step_{step:08d}")

@@ -483,6 +483,27 @@ def _validate(setup: Setup, state: TrainState, val: list[dict[str, np.ndarray]])
             vals.append(float(fn(params, model_in, jax.random.key(i))["loss"]))
         out[f"loss/{m}"] = float(np.mean(vals))
     out["loss"] = float(np.mean([v for k, v in out.items()]))
+    if "policy" in fns:  # the conditioning gap: the same loss with another window's history
+        shuffled = []
+        for i, b in enumerate(val):
+            model_in, _ = inputs.device_batch(shuffle_history(b))
+            shuffled.append(float(fns["policy"](params, model_in, jax.random.key(i))["loss"]))
+        out["loss/policy_shuffled_history"] = float(np.mean(shuffled))
+        out["policy_gap"] = out["loss/policy_shuffled_history"] - out["loss/policy"]
+    return out
+
+
+HISTORY_KEYS = ("history_frames", "history_moments", "proprio", "history_actions", "agent_pos")
+
+
+def shuffle_history(batch: Mapping[str, Any], shift: int = 1) -> dict[str, Any]:
+    """``batch`` with every window's observation (history frames / latents, proprioception, history
+    actions) replaced by another window's (rolled by ``shift`` along the batch); targets unchanged.
+    A model whose loss does not rise under it has not learnt to use its observation."""
+    out = dict(batch)
+    for k in HISTORY_KEYS:
+        if k in out:
+            out[k] = np.roll(np.asarray(out[k]), shift, axis=0)
     return out
 
 
