@@ -20,6 +20,7 @@ the same commands scale up: ``--episodes 2000 --uva-config configs/uva_pusht.py:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import time
@@ -59,10 +60,31 @@ def train_vae(data: Path, out: Path, spec: str, steps: int) -> dict[str, Any]:
         spec, [f"train.steps={steps}", f"train.eval_every={max(steps // 2, 1)}", "train.async_save=False"]
     )
     r = run(cfg, data, out)
-    return {"step": int(r["step"]), "psnr": float(r["psnr"]), "psnr_orig": float(r.get("psnr_orig", r["psnr"]))}
+    keys = ("psnr", "psnr_orig", "psnr_orig_mean_frame")
+    return {"step": int(r["step"]), **{k: float(r[k]) for k in keys if k in r}}
 
 
-def train_uva(data: Path, vae: Path, out: Path, spec: str, steps: int, overrides: Sequence[str]) -> dict[str, Any]:
+def build_latents(data: Path, vae: Path, out: Path, spec: str, variants: int) -> dict[str, Any]:
+    """The latent cache of every frame (+ ``variants`` augmented copies of each train episode):
+    UVA then trains from VAE moments, without the encoder and the per-window augmentation."""
+    from uva_jax.configs_io import load_config
+    from uva_jax.training.cache_latents import build_cache
+    from uva_jax.training.inputs import augment_config
+
+    aug = augment_config(load_config(spec).data)
+    paths = build_cache(vae, data, out, variants=variants if aug is not None else 0, augment=aug)
+    return {"variants": variants, "paths": paths}
+
+
+def train_uva(
+    data: Path,
+    vae: Path,
+    out: Path,
+    spec: str,
+    steps: int,
+    overrides: Sequence[str],
+    cache: dict[str, str] | None = None,
+) -> dict[str, Any]:
     from uva_jax.configs_io import load_config
     from uva_jax.training.trainer import train
 
@@ -75,8 +97,12 @@ def train_uva(data: Path, vae: Path, out: Path, spec: str, steps: int, overrides
         "train.eval_every=0",
         "train.sample_every=0",
         "train.tensorboard=False",
-        *overrides,
     ]
+    if cache:
+        ov.append(f"data.latent_cache={cache['train']}")
+        if "val" in cache:
+            ov.append(f"data.val_latent_cache={cache['val']}")
+    ov += list(overrides)
     if "tiny" in spec:
         ov.insert(0, "model.image_size=96")  # the env's frames; the model resizes them for its VAE
     cfg = load_config(spec, ov)
@@ -93,8 +119,26 @@ def read_metrics(path: Path) -> tuple[list[dict], list[dict]]:
                 r = json.loads(line)
             except ValueError:
                 continue
-            (val if any(k.startswith("val/") for k in r) else train).append(r)
+            split = r.get("split", "train")
+            if split == "val":
+                val.append(r)
+            elif split == "train":
+                train.append(r)
     return train, val
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # ~10 minutes on 2 CPU cores (2026-12-21): see docs/RESULTS.md "make demo"
+    "demo": dict(episodes=64, vae_steps=600, cache_variants=2, uva_steps=4000, eval_episodes=16),
+    # ~1 hour on 2 CPU cores
+    "cpu-hour": dict(episodes=192, vae_steps=1500, cache_variants=4, uva_steps=24000, eval_episodes=50),
+}
+
+
+def conditioning_gap(rec: dict[str, Any]) -> dict[str, float]:
+    """Policy-mode validation loss with the true history vs another window's (the trainer's val)."""
+    true, shuf = float(rec["loss/policy"]), float(rec["loss/policy_shuffled_history"])
+    return {"step": int(rec["step"]), "true": true, "shuffled": shuf, "gap": shuf - true}
 
 
 def plot_losses(records: list[dict], out: Path, keys: Sequence[str] = ("loss", "video_loss", "action_loss")) -> bool:
@@ -160,7 +204,7 @@ def evaluate_policy(ckpt: Path, out: Path, episodes: int, max_steps: int, seed_s
     from uva_jax.envs import samplers
     from uva_jax.envs.pusht import make_pusht
     from uva_jax.evaluation.backends import MJXBackend
-    from uva_jax.evaluation.runner import RunnerConfig, evaluate
+    from uva_jax.evaluation.runner import RunnerConfig, constant_policy, evaluate
     from uva_jax.serving.policy import Policy
 
     pol = Policy.from_checkpoint(ckpt)
@@ -168,17 +212,20 @@ def evaluate_policy(ckpt: Path, out: Path, episodes: int, max_steps: int, seed_s
     rc = RunnerConfig(
         n_obs_steps=pol.n_obs_steps, n_action_steps=pol.n_action_steps, max_steps=max_steps, n_video=2, progress=True
     )
-    res = evaluate(
-        MJXBackend(make_pusht("pusht")),
-        pol.runner_policy(),
+    backend, init = MJXBackend(make_pusht("pusht")), samplers.states_for_seeds(seeds)
+    res = evaluate(backend, pol.runner_policy(), None, init, jax.random.key(0), seeds=seeds, config=rc)
+    res.write(out)
+    # the trivial baseline on the same seeds: the agent held where it starts
+    hold = evaluate(
+        backend,
+        constant_policy(pol.n_action_steps),
         None,
-        samplers.states_for_seeds(seeds),
+        init,
         jax.random.key(0),
         seeds=seeds,
-        config=rc,
+        config=dataclasses.replace(rc, n_video=0, progress=False),
     )
-    res.write(out)
-    return res.summary()
+    return {**res.summary(), "hold_still": hold.summary()}
 
 
 def evaluate_video(ckpt: Path, data: Path, out: Path, clips: int) -> dict[str, Any]:
@@ -192,6 +239,10 @@ def evaluate_video(ckpt: Path, data: Path, out: Path, clips: int) -> dict[str, A
 def report(out: Path, info: dict[str, Any]) -> str:
     d, v, u, p, vid = info["data"], info["vae"], info["uva"], info["policy"], info.get("video", {})
     lo, hi = p["success_ci95"]
+    cached = ""
+    if "latents" in info:
+        cached = f" from the latent cache ({info['latents']['variants']} augmented copies per episode)"
+    seeds = f"seeds {info['seeds'][0]}..{info['seeds'][1]}, {info.get('eval_max_steps', '?')} steps"
     lines = [
         "# uva_jax demo: PushT in MJX, tiny VAE + tiny UVA on the CPU",
         "",
@@ -204,15 +255,34 @@ def report(out: Path, info: dict[str, Any]) -> str:
         "",
         "## VAE (`configs/vae_pusht.py:tiny`)",
         f"- {v['step']} steps; held-out reconstruction PSNR {v['psnr']:.2f} dB at the model's resolution, "
-        f"{v['psnr_orig']:.2f} dB at 96x96: `vae/`",
+        f"{v['psnr_orig']:.2f} dB at 96x96 (the mean training frame: {v.get('psnr_orig_mean_frame', float('nan')):.2f}"
+        " dB; a VAE that does not beat it sees no block and no agent): `vae/`",
         "",
         f"## UVA (`{u['config']}`, 96x96 inputs)",
-        f"- {u['final_step']} steps in {u['seconds']:.0f} s; loss {u['loss_first']:.3f} (first log) -> "
+        f"- {u['final_step']} steps in {u['seconds']:.0f} s{cached}; loss {u['loss_first']:.3f} (first log) -> "
         f"{u['loss_last']:.3f} (last log); curves in `loss.png`, all metrics in `uva/metrics.jsonl`",
+    ]
+    c = u.get("conditioning")
+    if c:
+        lines.append(
+            f"- conditioning (step {c['step']}, held-out windows): policy loss {c['true']:.4f} with the true history, "
+            f"{c['shuffled']:.4f} with another window's (gap {c['gap']:+.4f}; a model that ignores its "
+            "observation has gap ~0)"
+        )
+    hold = p.get("hold_still")
+    lines += [
         "",
         "## Policy in vectorised MJX PushT",
-        f"- {p['n_episodes']} episodes (seeds {info['seeds'][0]}..{info['seeds'][1]}): mean score "
-        f"{p['mean_score']:.3f}, success rate {p['success_rate']:.3f} (95 % CI [{lo:.3f}, {hi:.3f}])",
+        f"- {p['n_episodes']} episodes ({seeds}): mean score {p['mean_score']:.3f}, "
+        f"success rate {p['success_rate']:.3f} (95 % CI [{lo:.3f}, {hi:.3f}])",
+    ]
+    if hold:
+        lines.append(
+            f"- holding the agent still on the same seeds: mean score {hold['mean_score']:.3f} "
+            f"(the policy {'beats' if p['mean_score'] > hold['mean_score'] else 'does not beat'} it by "
+            f"{p['mean_score'] - hold['mean_score']:+.3f})"
+        )
+    lines += [
         "- rollout videos: " + ", ".join(f"`{f}`" for f in info["rollout_files"]),
         "",
         "## Video generation on held-out windows",
@@ -241,19 +311,30 @@ def report(out: Path, info: dict[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="uva-demo", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--out", default="demo_out")
-    p.add_argument("--episodes", type=int, default=48, help="expert demonstrations to generate")
+    p.add_argument(
+        "--preset",
+        default="demo",
+        choices=sorted(PRESETS),
+        help="sizes of every stage: demo (~10 min on 2 CPU cores) or cpu-hour (~1 h); flags below override",
+    )
+    p.add_argument("--episodes", type=int, default=None, help="expert demonstrations to generate")
     p.add_argument("--max-steps", type=int, default=300, help="expert episode budget (steps)")
     p.add_argument("--vae-config", default="configs/vae_pusht.py:tiny")
-    p.add_argument("--vae-steps", type=int, default=400)
+    p.add_argument("--vae-steps", type=int, default=None)
+    p.add_argument("--cache-variants", type=int, default=None, help="augmented copies per episode in the latent cache")
+    p.add_argument("--no-cache", action="store_true", help="train UVA from frames (VAE encode in every step)")
     p.add_argument("--uva-config", default="configs/uva_pusht.py:tiny")
-    p.add_argument("--uva-steps", type=int, default=1200)
-    p.add_argument("--eval-episodes", type=int, default=8)
-    p.add_argument("--eval-max-steps", type=int, default=200)
+    p.add_argument("--uva-steps", type=int, default=None)
+    p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--eval-max-steps", type=int, default=300)
     p.add_argument("--video-clips", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--keep", action="store_true", help="reuse data/ and vae/ from an earlier run in --out")
     p.add_argument("--set", action="append", default=[], help="extra UVA config override k=v (repeatable)")
     args = p.parse_args(argv)
+    for k, v in PRESETS[args.preset].items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
 
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -284,13 +365,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     info["vae"] = train_vae(data, vae, args.vae_config, args.vae_steps)
     done("vae")
 
+    cache = None
+    if not args.no_cache:
+        stage("latents")
+        shutil.rmtree(out / "latents", ignore_errors=True)
+        info["latents"] = build_latents(data, vae, out / "latents", args.uva_config, args.cache_variants)
+        cache = info["latents"]["paths"]
+        done("latents")
+
     stage("uva")
     shutil.rmtree(uva, ignore_errors=True)
-    info["uva"] = train_uva(data, vae, uva, args.uva_config, args.uva_steps, args.set)
+    info["uva"] = train_uva(data, vae, uva, args.uva_config, args.uva_steps, args.set, cache=cache)
     train_recs, _ = read_metrics(uva / "metrics.jsonl")
     losses = [r["loss"] for r in train_recs if "loss" in r]
+    _, val_recs = read_metrics(uva / "metrics.jsonl")
+    gap = [r for r in val_recs if "policy_gap" in r]
     info["uva"].update(
-        loss_first=losses[0] if losses else float("nan"), loss_last=losses[-1] if losses else float("nan")
+        loss_first=losses[0] if losses else float("nan"),
+        loss_last=losses[-1] if losses else float("nan"),
+        conditioning=conditioning_gap(gap[-1]) if gap else None,
     )
     plot_losses(train_recs, out / "loss.png")
     done("uva")
@@ -301,6 +394,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         uva / "checkpoints", out / "rollouts", args.eval_episodes, args.eval_max_steps, seed_start
     )
     info["seeds"] = [seed_start, seed_start + args.eval_episodes - 1]
+    info["eval_max_steps"] = args.eval_max_steps
     info["rollout_files"] = sorted(str(f.relative_to(out)) for f in (out / "rollouts").glob("rollout_*"))
     done("policy_eval")
 

@@ -202,6 +202,8 @@ def val_batches(sources: list[WindowSource], batch: int, n_batches: int, seed: i
     out = []
     for i in range(0, n - batch + 1, batch):
         ws = [src[int(j)] for j in idx[i : i + batch]]
+        # cached latents come as (variants, T, ...): validation reads the un-augmented variant 0
+        ws = [{**w, **{k: w[k][0] for k in ("history_moments", "future_moments") if k in w}} for w in ws]
         out.append({k: np.stack([w[k] for w in ws]) for k in ws[0]})
     return out
 

@@ -38,6 +38,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import json
+import logging
 import math
 import os
 import time
@@ -58,6 +59,8 @@ from uva_jax.data.storage import open_dataset
 from uva_jax.data.transforms import AugmentConfig, augment_clip
 from uva_jax.models.preprocess import bilinear_matrix, resize_bilinear, to_model_range
 from uva_jax.models.vae import AutoencoderKL, sample_posterior
+
+log = logging.getLogger("uva_jax.vae")
 
 Array = jax.Array
 Params = dict[str, Any]
@@ -623,16 +626,24 @@ def _ckpt_dir(path: str) -> str:
     return sub if os.path.isdir(sub) else os.fspath(path)
 
 
-def load_vae_params(path: str | os.PathLike) -> Params:
-    """The trained VAE params (pure dict, the layout of UVA ``params["vae"]``) from a VAE workdir, its
-    ``checkpoints/`` directory (latest step) or one step's checkpoint directory."""
+def read_vae_config(path: str | os.PathLike) -> VAEConfig:
+    """The :class:`VAEConfig` a VAE checkpoint was trained with (workdir, checkpoints/ or step dir)."""
     from uva_jax.utils import checkpoints
 
     path = _ckpt_dir(os.fspath(path))
     meta = checkpoints.read_meta(path)
     if meta.get("kind") != "vae":
         raise ValueError(f"{path}: not a VAE checkpoint (meta kind {meta.get('kind')!r})")
-    vae = _build(VAEConfig, meta["config"], "meta.config")
+    return _build(VAEConfig, meta["config"], "meta.config")
+
+
+def load_vae_params(path: str | os.PathLike) -> Params:
+    """The trained VAE params (pure dict, the layout of UVA ``params["vae"]``) from a VAE workdir, its
+    ``checkpoints/`` directory (latest step) or one step's checkpoint directory."""
+    from uva_jax.utils import checkpoints
+
+    vae = read_vae_config(path)
+    path = _ckpt_dir(os.fspath(path))
     target = jax.eval_shape(lambda: init_vae_params(vae, jax.random.key(0)))
     return checkpoints.restore_params(path, target=target, item="params")
 
@@ -710,6 +721,9 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
 
         ev_idx = eval_indices(eval_pool, tc.eval_frames, cfg.seed)
         eb = max(n_dev, -(-min(tc.eval_batch, max(1, len(ev_idx))) // n_dev) * n_dev)
+        # the trivial autoencoder: every eval frame "reconstructed" as the mean training frame. A VAE
+        # that does not beat it clearly encodes the static scene only (no block, no agent)
+        mean_psnr = mean_frame_psnr(train_pool.frames, eval_pool.frames[ev_idx], seed=cfg.seed)
 
         def evaluate(step: int, params: Params) -> dict[str, float]:
             sums = {"psnr": 0.0, "psnr_orig": 0.0, "psnr_orig_resize_only": 0.0, "l1": 0.0, "z_mean": 0.0, "z_sq": 0.0}
@@ -730,6 +744,7 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
                 if _is_main():
                     _write_grid(os.path.join(workdir, "samples", f"recon_{step:07d}.png"), real, rec)
             res = {k: v / len(ev_idx) for k, v in sums.items()}
+            res["psnr_orig_mean_frame"] = mean_psnr
             res["latent_std"] = float(np.sqrt(max(res.pop("z_sq") - res.pop("z_mean") ** 2, 1e-12)))
             _append(metrics_fn, {"kind": "eval", "step": step, **res, "frames": len(ev_idx), "split": eval_pool.split})
             return {"step": step, **res}
@@ -803,7 +818,7 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
                 break
         bar.close()
         flush(step)
-        if not last_eval or step == start:
+        if not last_eval or last_eval.get("step") != step:  # also after a time limit: the final params
             last_eval = evaluate(step, state["params"])
         if mgr.latest_step() != step:
             save(step, force=True)
@@ -823,6 +838,7 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
         "psnr": last_eval["psnr"],
         "psnr_orig": last_eval["psnr_orig"],
         "psnr_orig_resize_only": last_eval["psnr_orig_resize_only"],
+        "psnr_orig_mean_frame": last_eval["psnr_orig_mean_frame"],
         "eval_l1": last_eval["l1"],
         "eval_frames": int(len(ev_idx)),
         "eval_split": eval_pool.split,
@@ -834,11 +850,33 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
     print(
         f"VAE training done at step {step}: eval PSNR {result['psnr']:.2f} dB at {r}x{r} (model resolution), "
         f"{result['psnr_orig']:.2f} dB at {h}x{w} (original frames; the resize round trip alone gives "
-        f"{result['psnr_orig_resize_only']:.2f} dB), over {result['eval_frames']} "
+        f"{result['psnr_orig_resize_only']:.2f} dB; the mean training frame gives "
+        f"{result['psnr_orig_mean_frame']:.2f} dB), over {result['eval_frames']} "
         f"{eval_pool.split} frames; checkpoints in {ckpt_dir}",
         flush=True,
     )
+    if result["psnr_orig"] < result["psnr_orig_mean_frame"] + MEAN_FRAME_MARGIN_DB:
+        log.warning(
+            "VAE reconstruction (%.2f dB) is not %.0f dB above the mean training frame (%.2f dB): it has not "
+            "learnt what moves (the block, the agent), and a policy on its latents cannot see them; train "
+            "longer, with a larger lr or an L2 term (loss.l2_weight)",
+            result["psnr_orig"],
+            MEAN_FRAME_MARGIN_DB,
+            result["psnr_orig_mean_frame"],
+        )
     return result
+
+
+MEAN_FRAME_MARGIN_DB = 1.0
+
+
+def mean_frame_psnr(train_frames: np.ndarray, eval_frames: np.ndarray, *, seed: int = 0, n: int = 4096) -> float:
+    """PSNR (dB, mean over ``eval_frames``) of predicting every frame as the mean of (up to ``n``
+    random) ``train_frames``, uint8 (N, H, W, C): the floor a useful autoencoder must beat."""
+    idx = np.random.default_rng(seed).choice(len(train_frames), min(n, len(train_frames)), replace=False)
+    mean = np.mean(np.asarray(train_frames[np.sort(idx)], np.float32), axis=0)
+    err = np.mean((np.asarray(eval_frames, np.float32) - mean) ** 2, axis=(1, 2, 3))
+    return float(np.mean(10.0 * np.log10(255.0**2 / np.maximum(err, 1e-10))))
 
 
 LATENT_STATS_FILE = "latent_stats.json"
