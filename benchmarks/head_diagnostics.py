@@ -25,14 +25,11 @@ import jax.numpy as jnp
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from uva_jax.evaluation.heldout import heldout_windows, load_checkpoint  # noqa: E402
 from uva_jax.models import diffusion as gd  # noqa: E402
+from uva_jax.training import diagnostics  # noqa: E402
 
 
 def rel(a, b) -> float:
     return float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
-
-
-def spread(x) -> float:
-    return float(x.std(0).mean() / (jnp.abs(x).mean() + 1e-9))
 
 
 def main() -> int:
@@ -94,9 +91,10 @@ def main() -> int:
     def loss(p_, b_):
         return m.compute_loss(p_, b_, jax.random.key(0), mode="policy", train=False)[0]
 
-    shuffled = dict(tr, history_frames=tr["history_frames"][other])
-    l_true, l_other = float(loss(params, tr)), float(loss(params, shuffled))
-    print(f"  policy loss: true history {l_true:.5f}, another window's {l_other:.5f}")
+    # 8 (t, noise) draws of the same windows, true vs another window's history
+    gap = diagnostics.conditioning_gap(m, params, [tr] * 8)
+    t, o, d = gap["true"], gap["shuffled"], gap["gap"]
+    print(f"  policy loss: true history {t:.5f}, another window's {o:.5f} (gap {d:+.5f})")
     g = jax.grad(loss)(params, tr)
     norms = {k: float(jnp.sqrt(sum(jnp.sum(x**2) for x in jax.tree.leaves(v)))) for k, v in g.items() if k != "vae"}
     print("  policy-loss gradient norms: " + ", ".join(f"{k} {v:.3g}" for k, v in norms.items()))
@@ -105,10 +103,8 @@ def main() -> int:
     init["vae"] = params["vae"]
     print("variation across windows (std over windows / mean magnitude)")
     for name, p_ in (("init", init), ("trained", params)):
-        zt = m.features(p_, tr, jax.random.key(0), mode="policy", mask=full_mask)
-        hist = m._tokens(p_, tr, "history", jax.random.key(1))
-        agg = m._net(p_).action_head.agg(zt)
-        print(f"  {name:>7}: history tokens {spread(hist):.3f}, Z {spread(zt):.3f}, aggregator {spread(agg):.3f}")
+        sp = diagnostics.aggregator_spread(m, p_, tr)
+        print(f"  {name:>7}: history tokens {sp['history']:.3f}, Z {sp['z']:.3f}, aggregator {sp['aggregator']:.3f}")
     return 0
 
 

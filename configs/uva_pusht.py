@@ -57,11 +57,14 @@ def get_config(arg: str | None = None):
     cfg.train = common.train()
     if variant == "small":
         cfg.train.update(batch_size=32, num_steps=30_000, ckpt_every=1000, sample_every=5000, eval_every=5000)
+        # short from-scratch runs learn the observation far sooner at a larger lr than the official
+        # 1e-4 (tuned for batch 256 from MAR-B weights); docs/FIDELITY.md "Short-run recipe"
+        cfg.train.optim.update(lr=5e-4, warmup_steps=500, grad_clip=1.0)
     elif variant == "tiny":
         cfg.train.update(
             batch_size=8, num_steps=200, log_every=10, ckpt_every=50, val_every=50, val_batches=1, eval_episodes=4
         )
-        cfg.train.optim.warmup_steps = 10
+        cfg.train.optim.update(lr=1e-3, warmup_steps=10)
     if a.history:
         common.set_history(cfg, int(a.history))
     if a.action_only:

@@ -55,6 +55,7 @@ def get_config(arg: str | None = None):
             disc_factor=1.0,
             disc_layers=3,
             disc_ndf=64,
+            fg_weight=0.0,  # 1 + fg_weight * |x - batch mean| per pixel (0: LDM's unweighted loss)
         )
     )
     cfg.optim = common.mlc.ConfigDict(
@@ -101,6 +102,12 @@ def get_config(arg: str | None = None):
             time_limit_s=0.0,  # wall-clock budget of one run (save and stop; resume continues)
         )
     )
+    if variant in ("small", "tiny"):
+        # short from-scratch runs (docs/FIDELITY.md "Short-run recipe"): L1 alone learns the median
+        # frame -- background and goal, no block, no agent -- for hundreds of steps; L2 learns what
+        # moves from the first steps. The paper VAE is the official LDM KL-16 (L1), converted
+        cfg.loss.update(l1_weight=0.0, l2_weight=1.0)
+        cfg.optim.lr = 1e-3 if variant == "tiny" else 5e-4
     if variant == "tiny":
         cfg.train.update(
             dict(batch_size=8, steps=200, log_every=10, eval_every=50, eval_frames=64, eval_batch=16, save_every=100)

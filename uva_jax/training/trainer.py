@@ -25,7 +25,7 @@ import numpy as np
 from uva_jax.config import TASK_MODES
 from uva_jax.configs_io import model_config
 from uva_jax.models.registry import build_model
-from uva_jax.training import init_from, inputs, sharding
+from uva_jax.training import diagnostics, init_from, inputs, sharding
 from uva_jax.training.metrics import MetricWriter, model_flops, peak_flops, step_flops
 from uva_jax.training.optim import EMAConfig, OptimConfig, lr_schedule, make_optimizer
 from uva_jax.training.train_step import TrainState, init_state, make_train_step
@@ -484,26 +484,12 @@ def _validate(setup: Setup, state: TrainState, val: list[dict[str, np.ndarray]])
         out[f"loss/{m}"] = float(np.mean(vals))
     out["loss"] = float(np.mean([v for k, v in out.items()]))
     if "policy" in fns:  # the conditioning gap: the same loss with another window's history
-        shuffled = []
-        for i, b in enumerate(val):
-            model_in, _ = inputs.device_batch(shuffle_history(b))
-            shuffled.append(float(fns["policy"](params, model_in, jax.random.key(i))["loss"]))
-        out["loss/policy_shuffled_history"] = float(np.mean(shuffled))
-        out["policy_gap"] = out["loss/policy_shuffled_history"] - out["loss/policy"]
-    return out
-
-
-HISTORY_KEYS = ("history_frames", "history_moments", "proprio", "history_actions", "agent_pos")
-
-
-def shuffle_history(batch: Mapping[str, Any], shift: int = 1) -> dict[str, Any]:
-    """``batch`` with every window's observation (history frames / latents, proprioception, history
-    actions) replaced by another window's (rolled by ``shift`` along the batch); targets unchanged.
-    A model whose loss does not rise under it has not learnt to use its observation."""
-    out = dict(batch)
-    for k in HISTORY_KEYS:
-        if k in out:
-            out[k] = np.roll(np.asarray(out[k]), shift, axis=0)
+        batches = [inputs.device_batch(b)[0] for b in val if len(b["actions"]) > 1]
+        if batches:
+            policy = fns["policy"]
+            g = diagnostics.conditioning_gap(model, params, batches, loss_fn=lambda p, b, k: policy(p, b, k)["loss"])
+            out["loss/policy_shuffled_history"] = g["shuffled"]
+            out["policy_gap"] = g["shuffled"] - out["loss/policy"]
     return out
 
 

@@ -82,6 +82,10 @@ class LossConfig:
     disc_factor: float = 1.0
     disc_layers: int = 3
     disc_ndf: int = 64
+    # weight of each pixel's reconstruction error: 1 + fg_weight * |x - batch mean|, channel mean. 0 =
+    # off (LDM). Short from-scratch runs on scenes with a static background otherwise learn the mean
+    # frame first and the small things that move (the agent, the block) last, or never
+    fg_weight: float = 0.0
 
     @property
     def use_disc(self) -> bool:
@@ -263,15 +267,27 @@ def vae_loss(
         ``(nll + kl_weight * kl, metrics)``; ``nll``/``kl`` are sums over pixels/latents divided by
         the batch size (LDM), ``rec`` the mean per-pixel reconstruction loss, ``l1`` the mean |x - x'|.
     """
-    d = x.astype(jnp.float32) - recon.astype(jnp.float32)
+    x = x.astype(jnp.float32)
+    d = x - recon.astype(jnp.float32)
     rec = cfg.l1_weight * jnp.abs(d)
     if cfg.l2_weight:
         rec = rec + cfg.l2_weight * jnp.square(d)
+    if cfg.fg_weight:
+        rec = rec * foreground_weights(x, cfg.fg_weight)
     b = x.shape[0]
     nll = jnp.sum(rec / jnp.exp(nll_logvar) + nll_logvar) / b
     kl = jnp.sum(kl_divergence(mean, logvar)) / b
     loss = nll + cfg.kl_weight * kl
     return loss, {"loss": loss, "nll": nll, "kl": kl, "rec": jnp.mean(rec), "l1": jnp.mean(jnp.abs(d))}
+
+
+def foreground_weights(x: Array, fg_weight: float) -> Array:
+    """Per-pixel loss weights (B, H, W, 1): ``1 + fg_weight * mean_c |x - mean_batch(x)|`` for images
+    in [-1, 1]. Pixels that match the batch's average scene (background, a fixed goal marker) keep
+    weight 1; pixels of what moves between frames (PushT's agent and block) weigh up to
+    ``1 + 2 fg_weight``. Constant (no gradient)."""
+    dev = jnp.mean(jnp.abs(x - jnp.mean(x, axis=0, keepdims=True)), axis=-1, keepdims=True)
+    return jax.lax.stop_gradient(1.0 + fg_weight * dev)
 
 
 # ---- PatchGAN discriminator (pix2pix NLayerDiscriminator, as in LDM / taming) ------------------

@@ -1,0 +1,88 @@
+"""The conditioning diagnostics (``training.diagnostics``): the policy loss with a shuffled history
+is the same for a model that cannot see its history and clearly higher for one that learnt to use
+it; ``shuffle_history`` moves observations only."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from conftest import make_batch, perturb_heads, tiny_model_config
+
+from uva_jax.models.uva import UVA
+from uva_jax.training import diagnostics
+
+
+def test_shuffle_history_moves_observations_only():
+    b = {
+        "history_frames": np.arange(4)[:, None] * np.ones((4, 3)),
+        "proprio": np.arange(4.0)[:, None],
+        "future_frames": np.arange(4)[:, None] * np.ones((4, 3)),
+        "actions": np.arange(4.0)[:, None],
+    }
+    s = diagnostics.shuffle_history(b)
+    np.testing.assert_array_equal(s["history_frames"][:, 0], [3, 0, 1, 2])
+    np.testing.assert_array_equal(s["proprio"][:, 0], [3, 0, 1, 2])
+    np.testing.assert_array_equal(s["future_frames"], b["future_frames"])  # targets stay
+    np.testing.assert_array_equal(s["actions"], b["actions"])
+    with pytest.raises(ValueError, match=">= 2 windows"):
+        diagnostics.shuffle_history({k: v[:1] for k, v in b.items()})
+
+
+def _cut_history(params):
+    """The trunk's projection of the history tokens zeroed: the model cannot see its history."""
+    p = jax.tree.map(lambda x: x, params)
+    p["trunk"]["z_proj_cond"] = jax.tree.map(jnp.zeros_like, p["trunk"]["z_proj_cond"])
+    return p
+
+
+def test_gap_is_zero_for_a_model_that_cannot_see_its_history():
+    cfg = tiny_model_config()
+    m = UVA(cfg)
+    params = perturb_heads(m.init(jax.random.key(0)), jax.random.key(1), scale=0.3)
+    batch = make_batch(cfg, jax.random.key(2), batch=4, frames=False)
+    blind = diagnostics.conditioning_gap(m, _cut_history(params), [batch, batch])
+    assert abs(blind["gap"]) < 1e-6 * max(1.0, blind["true"])
+    seeing = diagnostics.conditioning_gap(m, params, [batch, batch])
+    assert abs(seeing["gap"]) > 1e-4  # random weights already depend on the history
+
+
+def test_gap_opens_when_the_model_learns_from_its_history():
+    """Synthetic windows whose actions are +0.8 or -0.8 as the history latents are bright or dark:
+    a tiny UVA trained in policy mode must use its history, and the diagnostic must show it."""
+    cfg = tiny_model_config()
+    m = UVA(cfg)
+    g, z = cfg.vae.latent_size, cfg.vae.z_channels
+    sign = np.array([1.0, -1.0] * 8, np.float32)  # 16 windows
+
+    def moments(t: int) -> np.ndarray:
+        mean = sign[:, None, None, None, None] * np.ones((16, t, g, g, z), np.float32) * 3.0
+        return np.concatenate([mean, np.full_like(mean, -6.0)], -1)
+
+    batch = {
+        "history_moments": moments(cfg.n_history),
+        "future_moments": moments(cfg.n_future),
+        "actions": np.broadcast_to(0.8 * sign[:, None, None], (16, cfg.n_actions, cfg.act_dim)).copy(),
+    }
+    params = m.init(jax.random.key(0))
+    tx = optax.adam(2e-3)
+    opt = tx.init(params)
+
+    @jax.jit
+    def step(p, o, k):
+        loss, grads = jax.value_and_grad(lambda q: m.compute_loss(q, batch, k, mode="policy")[0])(p)
+        grads["vae"] = jax.tree.map(jnp.zeros_like, grads["vae"])  # frozen
+        u, o = tx.update(grads, o, p)
+        return optax.apply_updates(p, u), o, loss
+
+    before = diagnostics.conditioning_gap(m, params, [batch] * 4)
+    for i in range(150):
+        params, opt, _ = step(params, opt, jax.random.key(100 + i))
+    after = diagnostics.conditioning_gap(m, params, [batch] * 4)
+    # at the official init the heads ignore Z (zero adaLN): no gap; trained, the wrong history costs
+    assert abs(before["gap"]) < 0.01, before
+    assert after["gap"] > 0.1 and after["shuffled"] > 1.5 * after["true"], after
+    spread = diagnostics.aggregator_spread(m, params, batch)
+    assert spread["aggregator"] > 0.05, spread
