@@ -37,7 +37,23 @@ import numpy as np
 import orbax.checkpoint as ocp
 from etils import epath
 
+from uva_jax.utils.paths import absolute
+
 log = logging.getLogger(__name__)
+
+
+class _DropReadOnlyNotes(logging.Filter):
+    """orbax warns twice each time a read-only manager lists the steps of a directory (every
+    restore / read_meta / list_steps): what it says is expected here, so it is dropped."""
+
+    NOTES = ("CheckpointManagerOptions.read_only=True", "Given directory is read only")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = str(record.msg)
+        return not any(n in msg for n in self.NOTES)
+
+
+logging.getLogger("absl").addFilter(_DropReadOnlyNotes())
 
 STATE, PARAMS, DATA_ITER, DATA_ITER_JSON, META = "state", "params", "data_iter", "data_iter_json", "meta"
 
@@ -257,7 +273,7 @@ def _steps_newest_first(directory: epath.Path) -> list[int]:
 def list_steps(path: str | os.PathLike) -> list[int]:
     """The committed steps of a manager directory, ascending ([] if none; a step directory: its own
     step, from its name)."""
-    path = epath.Path(path)
+    path = epath.Path(absolute(path))
     if not path.exists():
         raise CheckpointError(f"checkpoint path {path} does not exist")
     if _is_step_dir(path):
@@ -268,7 +284,7 @@ def list_steps(path: str | os.PathLike) -> list[int]:
 def _first_good(path: str | os.PathLike, item: str, read: Any) -> Any:
     """``read(<step dir>/<item>)`` for a step directory, or for the newest readable step of a
     manager directory (unreadable steps are skipped with a warning)."""
-    path = epath.Path(path)
+    path = epath.Path(absolute(path))
     if not path.exists():
         raise CheckpointError(f"checkpoint path {path} does not exist")
     if _is_step_dir(path):
@@ -344,7 +360,8 @@ class CheckpointManager:
     ):
         """
         Args:
-          directory: the checkpoint root (created if missing); local path or any epath URL (gs://).
+          directory: the checkpoint root (created if missing); local path (relative to the current
+            directory) or any epath URL (gs://).
           save_every: :meth:`should_save` is true for steps divisible by this.
           keep_last: keep the newest ``keep_last`` steps ...
           keep_every: ... plus every step divisible by ``keep_every`` (None: none extra).
@@ -353,7 +370,7 @@ class CheckpointManager:
         """
         if save_every < 1 or keep_last < 1 or (keep_every is not None and keep_every < 1):
             raise ValueError(f"save_every={save_every}, keep_last={keep_last}, keep_every={keep_every} must be >= 1")
-        self.directory = epath.Path(directory)
+        self.directory = epath.Path(absolute(directory))  # orbax refuses relative paths
         self.save_every = save_every
         self.keep_last = keep_last
         self.keep_every = keep_every
