@@ -32,7 +32,12 @@ class DataError(ValueError):
     """Bad input data; the message names the file, the episode and the field."""
 
     def __init__(self, msg: str, *, source: str = "?", episode: str | int = "?", field: str = "?"):
-        super().__init__(f"{source}: episode {episode}: field {field!r}: {msg}")
+        where = [str(source)]  # the parts that are known ("?": not about one episode / field)
+        if str(episode) != "?":
+            where.append(f"episode {episode}")
+        if field != "?":
+            where.append(f"field {field!r}")
+        super().__init__(": ".join([*where, msg]))
         self.source, self.episode, self.field = source, episode, field
 
 

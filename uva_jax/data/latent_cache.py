@@ -22,6 +22,7 @@ import numpy as np
 
 from uva_jax.data.episodes import DataError
 from uva_jax.data.transforms import AugmentConfig, augment_clip
+from uva_jax.utils.progress import StepBar
 
 EncodeFn = Callable[[np.ndarray], np.ndarray]  # frames (N, H, W, 3) uint8 -> moments (N, h, w, 2z)
 
@@ -42,13 +43,11 @@ def build_latent_cache(
     """Encode every frame of every episode (and ``variants`` augmented copies) into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    it = range(len(episodes))
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(it, desc="latent cache")
+    bar = StepBar(  # "compiling" while the encoder compiles for the first chunk
+        total=len(episodes), desc="latent cache", unit="ep", disable=not progress
+    )
     shape = None
-    for i in it:
+    for i in range(len(episodes)):
         ep = episodes[i]
         frames = np.asarray(ep["frames"])
         rng = np.random.default_rng([seed, i])
@@ -63,6 +62,8 @@ def build_latent_cache(
         with open(tmp, "wb") as f:
             np.save(f, arr)
         os.replace(tmp, out / f"ep_{i:06d}.npy")
+        bar.update(1)
+    bar.close()
     meta = {"episodes": len(episodes), "variants": variants, "dtype": dtype, "moment_shape": list(shape or ())}
     meta.update(info or {})
     tmp = out / ".cache.json.tmp"

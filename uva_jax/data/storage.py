@@ -135,7 +135,11 @@ class EpisodeSource:
         self.path = os.fspath(path)
         self.split = split
         if not os.path.isdir(self.path):
-            raise DataError("dataset directory does not exist", source=self.path, field="path")
+            raise DataError(
+                "dataset directory does not exist (write one with `python -m data_pipelines.generate --out DIR` "
+                "or data_pipelines.writer.write_dataset)",
+                source=os.path.abspath(self.path),
+            )
         meta_fn = os.path.join(self.path, METADATA_FILE)
         self.metadata = _read_json(meta_fn)
         self.norm_stats = _read_json(os.path.join(self.path, NORM_STATS_FILE))

@@ -16,9 +16,12 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+
+from uva_jax.envs.mjx_quiet import mjx  # before brax, which imports mujoco.mjx too
+
+# isort: split
 from brax.envs.base import Env, State
 from flax import struct
-from mujoco import mjx
 
 from uva_jax.envs import pusht_geometry as geo
 from uva_jax.envs import pusht_physics as phys

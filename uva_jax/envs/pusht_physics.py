@@ -20,9 +20,9 @@ import functools
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
 from uva_jax.envs import pusht_geometry as geo
+from uva_jax.envs.mjx_quiet import mjx
 
 Array = jax.Array
 PX = 1e-3  # metres per pixel

@@ -22,9 +22,12 @@ import functools
 import jax
 import jax.numpy as jnp
 import mujoco
+
+from uva_jax.envs.mjx_quiet import mjx  # before brax, which imports mujoco.mjx too
+
+# isort: split
 from brax.envs.base import Env, State
 from flax import struct
-from mujoco import mjx
 
 from uva_jax.envs import pusht_geometry as geo
 

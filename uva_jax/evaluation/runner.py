@@ -23,6 +23,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from uva_jax.utils.progress import StepBar
+
 Policy = Callable[[Any, dict[str, np.ndarray], jax.Array], Any]
 
 
@@ -53,11 +55,10 @@ class EvalResult:
         n = len(self.max_reward)
         sr = float(self.success.mean())
         lo, hi = wilson_interval(int(self.success.sum()), n)
-        sem = float(self.max_reward.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
         return {
             "n_episodes": n,
             "mean_score": self.mean_score,
-            "mean_score_ci95": [self.mean_score - 1.96 * sem, self.mean_score + 1.96 * sem],
+            "mean_score_ci95": list(bootstrap_mean_interval(self.max_reward)),
             "success_rate": sr,
             "success_ci95": [lo, hi],
             "mean_steps": float(self.steps.mean()),
@@ -86,6 +87,24 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     centre = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def bootstrap_mean_interval(
+    scores: np.ndarray, *, level: float = 0.95, n_boot: int = 2000, seed: int = 0, bounds: tuple[float, float] = (0, 1)
+) -> tuple[float, float]:
+    """Percentile-bootstrap interval of the mean of ``scores`` (seeded: the same scores give the
+    same interval), inside ``bounds``: unlike mean +- 1.96 SEM it never leaves the range a score in
+    [0, 1] can have (a few successes among zeros gave a negative lower end). One or no episode says
+    nothing about the spread: the whole range."""
+    x = np.asarray(scores, np.float64).ravel()
+    lo_b, hi_b = float(bounds[0]), float(bounds[1])
+    if len(x) < 2:
+        return lo_b, hi_b
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, len(x), (n_boot, len(x)))].mean(axis=1)
+    alpha = (1.0 - level) / 2.0
+    lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
+    return float(np.clip(lo, lo_b, hi_b)), float(np.clip(hi, lo_b, hi_b))
 
 
 def write_video(path: str | Path, frames: np.ndarray, fps: int = 10) -> None:
@@ -126,13 +145,11 @@ def evaluate(
     videos: list[list[np.ndarray]] = [[obs["pixels"][i]] for i in range(nv)]
 
     n_calls = math.ceil(config.max_steps / config.n_action_steps)
-    it = range(n_calls)
-    if config.progress:
-        from tqdm import tqdm
-
-        it = tqdm(it, desc=f"eval {n} episodes", leave=False)
+    bar = StepBar(  # "compiling" during the first policy call
+        total=n_calls, desc=f"eval {n} episodes", unit="call", leave=False, disable=not config.progress
+    )
     t = 0
-    for c in it:
+    for c in range(n_calls):
         k = min(config.n_action_steps, config.max_steps - t)
         chunk = np.asarray(policy(params, hist, jax.random.fold_in(key, c)))
         if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[1] < k or chunk.shape[2] != 2:
@@ -150,8 +167,10 @@ def evaluate(
             if not was_done[i]:
                 videos[i].extend(obs_seq["pixels"][i, : first[i]])
         t += k
+        bar.update(1)
         if success.all():
             break
+    bar.close()
     return EvalResult(seeds, max_reward, success, steps, [np.stack(v) for v in videos])
 
 

@@ -54,6 +54,7 @@ from flax import nnx
 
 from uva_jax.models import diffusion as gd
 from uva_jax.models.layers import floating_cast, torch_default_bias_init, torch_default_kernel_init, torch_linear
+from uva_jax.models.spec import check_inputs
 
 Array = jax.Array
 Params = dict[str, Any]
@@ -602,6 +603,7 @@ class DiffusionPolicyCNN:
             raise ValueError(f"dp_cnn has only the 'policy' mode, got mode={mode!r}")
         if "actions" not in batch:
             raise KeyError(f"dp_cnn loss needs 'actions' (B, {cfg.horizon}, {cfg.act_dim}); got {sorted(batch)}")
+        check_inputs(cfg, batch, "batch")
         a = batch["actions"].astype(jnp.float32)
         if a.ndim != 3 or tuple(a.shape[1:]) != (cfg.horizon, cfg.act_dim):
             raise ValueError(f"actions must be (B, {cfg.horizon}, {cfg.act_dim}), got {tuple(a.shape)}")
@@ -650,6 +652,7 @@ class DiffusionPolicyCNN:
         ``num_steps``: inference steps (None: ``config.num_inference_steps``); ``temperature``
         scales the per-step noise (None / 1.0: DDPM)."""
         cfg = self.config
+        check_inputs(cfg, obs, "obs")
         net = self._net(params)
         cond = self._global_cond(net, obs, None)
         d = self.sample_diffusion(num_steps)

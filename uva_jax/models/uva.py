@@ -15,7 +15,9 @@ Batch / observation keys (NHWC frames, uint8 [0, 255] or float [0, 1]):
 normalised to [-1, 1]; optional ``history_moments`` / ``future_moments`` (B, T, h, w, 2z) from a
 latent cache instead of frames, ``text`` (B, text_dim), ``proprio`` (B, P, proprio_dim),
 ``history_actions`` (B, Ah, act_dim), ``proprio_target`` (B, A, proprio_pred_dim), ``has_actions``
-(B,) bool for action-free video.
+(B,) bool for action-free video. :mod:`uva_jax.models.spec` types these (``batch_spec(config)``),
+builds valid fakes (``fake_batch`` / ``fake_obs``) and every function here refuses an unknown key
+or a wrong shape by name (:class:`uva_jax.models.spec.InputSpecError`).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from uva_jax.models.diffusion_head import SimpleMLPAdaLN
 from uva_jax.models.layers import floating_cast
 from uva_jax.models.modes import NEEDS_ACTIONS, mode_id, mode_spec, mode_tables
 from uva_jax.models.preprocess import resize_bilinear, to_model_range, to_unit_range
+from uva_jax.models.spec import check_inputs
 from uva_jax.models.trunk import Trunk, TrunkInputs
 from uva_jax.models.vae import AutoencoderKL, sample_posterior
 
@@ -229,6 +232,7 @@ class UVA:
         micro-batches, so the accumulated step is one mode and one ratio as the official single
         batch is; everything per example still comes from ``key``. None: from ``key``."""
         cfg = self.config
+        check_inputs(cfg, batch, "batch")
         k_hist, k_fut, k_mask, k_mode, k_drop, k_text, k_loss = jax.random.split(key, 7)
         k_ratio = None
         if batch_key is not None:
@@ -545,6 +549,7 @@ class UVA:
 
         Returns normalised actions (B, n_actions, act_dim) in [-1, 1]."""
         cfg = self.config
+        check_inputs(cfg, obs, "obs")
         if not cfg.predict_action:
             raise ValueError("sample_actions needs an action head (config.predict_action=True)")
         k_h, k_a = jax.random.split(key)
@@ -578,6 +583,7 @@ class UVA:
         ``future_moments`` (and ``text``/``proprio`` if the config uses them)."""
         cfg = self.config
         data = {"future_frames": frames} if not isinstance(frames, Mapping) else dict(frames)
+        check_inputs(cfg, data, "batch")
         k_f, k_a = jax.random.split(key)
         net = self._net(params)
         future = self._tokens(params, data, "future", k_f)
@@ -610,6 +616,7 @@ class UVA:
         ``actions`` (from the final pass) if ``return_actions``; ``writes`` / ``revealed_at``
         (B, S, Tf) per-token write counts and reveal iterations if ``return_trace``."""
         cfg = self.config
+        check_inputs(cfg, obs if actions is None else {**obs, "actions": actions}, "obs")
         if not cfg.predict_video:
             raise ValueError("generate_video needs a video head (config.predict_video=True)")
         k_iters = cfg.video_num_iters if num_iters is None else int(num_iters)

@@ -25,6 +25,7 @@ from uva_jax.data.latent_cache import build_latent_cache
 from uva_jax.data.storage import open_dataset
 from uva_jax.data.transforms import AugmentConfig
 from uva_jax.training.vae_trainer import load_vae_params, preprocess, read_vae_config, vae_graphdef
+from uva_jax.utils.paths import absolute
 
 
 def vae_encoder(vae_workdir: str | os.PathLike, chunk: int = 64) -> Callable[[np.ndarray], np.ndarray]:
@@ -66,15 +67,17 @@ def build_cache(
 ) -> dict[str, str]:
     """A latent cache per split under ``out_dir/<split>`` (train: clean + ``variants`` augmented
     copies per episode; the other splits clean only). Returns ``{split: path}`` for the data config
-    (``data.latent_cache`` = train, ``data.val_latent_cache`` = val)."""
+    (``data.latent_cache`` = train, ``data.val_latent_cache`` = val). Relative paths: against the
+    current directory (the returned ones are absolute)."""
+    vae_workdir, data_dir, out_dir = absolute(vae_workdir), absolute(data_dir), absolute(out_dir)
+    have = open_dataset(data_dir, splits[0]).metadata.get("splits", {})  # a missing dataset fails here
     encode = vae_encoder(vae_workdir)
-    info = {"vae": os.path.abspath(os.fspath(vae_workdir)), "data": os.path.abspath(os.fspath(data_dir))}
+    info = {"vae": vae_workdir, "data": data_dir}
     out: dict[str, str] = {}
     for split in splits:
-        try:
-            eps = open_dataset(data_dir, split)
-        except Exception:  # noqa: BLE001 - a dataset without that split (e.g. no val)
+        if split not in have:  # e.g. a dataset without a val split
             continue
+        eps = open_dataset(data_dir, split)
         path = Path(out_dir) / split
         k = variants if split == "train" else 0
         build_latent_cache(eps, encode, path, variants=k, augment=augment, seed=seed, progress=progress, info=info)

@@ -12,6 +12,7 @@ import jax
 import numpy as np
 
 from uva_jax.training.sharding import path_str
+from uva_jax.utils import checkpoints
 
 log = logging.getLogger("uva_jax.training")
 
@@ -51,4 +52,34 @@ def summarize(report: Mapping[str, list[str]]) -> str:
     return (
         f"copied {len(report['copied'])} arrays; kept {len(report['missing'])} not in the source and "
         f"{len(report['shape_mismatch'])} with other shapes; {len(report.get('unused', []))} source arrays unused"
+    )
+
+
+def vae_provenance(init_checkpoint: str | Any) -> str:
+    """Whether the VAE in an ``init_from`` checkpoint was trained: "checkpoint" when that run loaded
+    one (its own ``train.vae_checkpoint``, or a converted official checkpoint) or it cannot be told
+    (it started from another ``init_from``), "inherited-random" when that run trained on a random VAE."""
+    try:
+        meta = checkpoints.read_meta(init_checkpoint)
+    except checkpoints.CheckpointError:
+        return "checkpoint"
+    train_cfg = (meta.get("config") or {}).get("train") or {}
+    known = train_cfg.get("vae_checkpoint") or train_cfg.get("init_from")
+    if meta.get("kind") == "uva" or known or not meta.get("config"):
+        return "checkpoint"
+    return "inherited-random"
+
+
+def warn_random_vae(provenance: str, init: str = "") -> None:
+    """Say loudly that the frozen VAE is untrained: its latents keep little of the frames, so the
+    video and policy losses learn from noise-like targets."""
+    why = f" (the init_from run {init} trained on a random VAE too)" if provenance == "inherited-random" else ""
+    bar = "!" * 78
+    log.warning(
+        "\n%s\n!! training with a RANDOM frozen VAE%s.\n!! Set --config.train.vae_checkpoint=RUN (a "
+        "uva-train-vae workdir, or `uva-convert vae` output):\n!! without it the latents keep little of the "
+        "frames.\n%s",
+        bar,
+        why,
+        bar,
     )

@@ -23,13 +23,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from uva_jax.config import TASK_MODES
-from uva_jax.configs_io import model_config
+from uva_jax.configs_io import model_config, resolve_paths
 from uva_jax.models.registry import build_model
 from uva_jax.training import init_from, inputs, sharding
 from uva_jax.training.metrics import MetricWriter, model_flops, peak_flops, step_flops
 from uva_jax.training.optim import EMAConfig, OptimConfig, lr_schedule, make_optimizer
 from uva_jax.training.train_step import TrainState, init_state, make_train_step
 from uva_jax.utils import checkpoints
+from uva_jax.utils.paths import absolute
 
 log = logging.getLogger("uva_jax.training")
 
@@ -168,6 +169,7 @@ def _apply_inits(setup: Setup, state: TrainState) -> TrainState:
             "and trains two stages (config arg stage=1, then stage=2 with init_from the stage-1 run)",
             trunk.width,
         )
+    vae_from = "random"
     if t.get("init_from", ""):
         src = checkpoints.restore_params(_checkpoint_path(t.init_from))
         params, rep = init_from.merge_matching(state.params, src)
@@ -176,6 +178,7 @@ def _apply_inits(setup: Setup, state: TrainState) -> TrainState:
         if "vae" in src and not t.get("vae_checkpoint", ""):
             frozen, _ = init_from.merge_matching(state.frozen, {"vae": src["vae"]})
             state = state.replace(frozen=frozen)
+            vae_from = init_from.vae_provenance(_checkpoint_path(t.init_from))
     if t.get("vae_checkpoint", ""):
         vae = checkpoints.restore_params(_checkpoint_path(t.vae_checkpoint))
         vae = vae.get("vae", vae) if isinstance(vae, dict) else vae
@@ -187,6 +190,9 @@ def _apply_inits(setup: Setup, state: TrainState) -> TrainState:
             )
         state = state.replace(frozen=frozen)
         log.warning("vae_checkpoint %s: %d arrays loaded (frozen)", t.vae_checkpoint, len(rep["copied"]))
+        vae_from = "checkpoint"
+    if vae_from != "checkpoint" and "vae" in state.frozen:
+        init_from.warn_random_vae(vae_from, t.get("init_from", ""))
     return state
 
 
@@ -257,9 +263,10 @@ def train(
     stop_at: int | None = None,
 ) -> dict[str, Any]:
     """Train (or resume) to ``cfg.train.num_steps``; ``stop_at`` ends earlier (tests). Returns a
-    summary dict (final step, last metrics, wall time)."""
-    wd = Path(workdir)
-    wd.mkdir(parents=True, exist_ok=True)
+    summary dict (final step, last metrics, wall time). Relative paths (``workdir``, the config's
+    path fields) are taken against the current directory; nothing is written before the data opens."""
+    wd = Path(absolute(workdir))
+    cfg = resolve_paths(cfg.copy_and_resolve_references())
     t = cfg.train
     cfg = _resolve_vae_scale(cfg)
     cfg = _adopt_frame_size(cfg)
@@ -268,6 +275,7 @@ def train(
     seed = int(cfg.get("seed", 0))
     data = inputs.build_inputs(cfg, model_cfg, global_batch=int(t.batch_size), seed=seed)
     it = iter(data.loader)
+    wd.mkdir(parents=True, exist_ok=True)
     meta = {
         "config": json.loads(cfg.to_json_best_effort()),
         "normalizers": inputs.normalizers_to_json(data.normalizers),
@@ -293,9 +301,20 @@ def train(
             check_resume_data(restored.meta, meta, wd / "checkpoints")
             state = restored.state
             log.warning("resumed from step %d (%s)", restored.step, wd / "checkpoints")
-        summary = _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at)
+        try:
+            summary = _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at)
+        except BaseException:
+            _close_quietly(ckpt)  # the loop's error is the one to report, not a pending save's
+            raise
     ckpt.close()
     return summary
+
+
+def _close_quietly(ckpt: checkpoints.CheckpointManager) -> None:
+    try:
+        ckpt.close()
+    except Exception as e:  # noqa: BLE001 - secondary to the error being raised
+        log.warning("while stopping on an error, closing the checkpoints failed too: %s", e)
 
 
 # data settings that change what a resumed run trains on; missing in an older checkpoint = this value
@@ -376,9 +395,9 @@ def _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at) -> dict[s
 
     pbar = None
     if t.get("progress", True) and jax.process_index() == 0:
-        from tqdm import tqdm
+        from uva_jax.utils.progress import StepBar
 
-        pbar = tqdm(total=total, initial=start, desc="train", dynamic_ncols=True)
+        pbar = StepBar(total=total, initial=start, desc="train", dynamic_ncols=True)
     step = start
     limit = float(t.get("time_limit_s", 0) or 0)  # wall-clock budget of this run (0 = none)
     t_loop = time.perf_counter()

@@ -59,6 +59,7 @@ from uva_jax.data.storage import open_dataset
 from uva_jax.data.transforms import AugmentConfig, augment_clip
 from uva_jax.models.preprocess import bilinear_matrix, resize_bilinear, to_model_range
 from uva_jax.models.vae import AutoencoderKL, sample_posterior
+from uva_jax.utils.paths import absolute
 
 log = logging.getLogger("uva_jax.vae")
 
@@ -668,13 +669,12 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
     """Train (or resume from the latest checkpoint in ``workdir``) and return the final metrics:
     ``step``, ``psnr`` / ``psnr_orig`` (eval, dB), ``eval_l1``, ``train`` (the last logged train
     metrics), ``checkpoint`` (the checkpoint directory) and ``resumed_from`` (step or None)."""
-    from tqdm import tqdm
-
     from uva_jax.utils.checkpoints import CheckpointManager, read_meta
+    from uva_jax.utils.progress import StepBar
 
     cfg = parse_config(config)
     tc = cfg.train
-    data_dir, workdir = os.fspath(data_dir), os.fspath(workdir)
+    data_dir, workdir = absolute(data_dir), absolute(workdir)  # relative: against the current directory
     if cfg.uva_config:
         check_uva_compat(cfg.vae, cfg.uva_config)
     fns = get_fns(cfg)
@@ -788,7 +788,7 @@ def train_vae(config: Any, data_dir: str | os.PathLike, workdir: str | os.PathLi
             }
             mgr.save(step, state=state, params=state["params"], meta=meta, force=force)
 
-        bar = tqdm(total=tc.steps, initial=start, disable=not tc.progress, desc="vae", dynamic_ncols=True)
+        bar = StepBar(total=tc.steps, initial=start, disable=not tc.progress, desc="vae", dynamic_ncols=True)
         prefetch = _Prefetch(
             lambda s: sample_batch(train_pool, s, tc.batch_size, cfg.seed, cfg.data), start, tc.steps, tc.prefetch
         )
