@@ -12,15 +12,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from collections.abc import Sequence
+
+from uva_jax.cli.common import ArgumentParser, cli_path, run
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="uva-cache", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--vae", required=True, help="a uva-train-vae workdir (or its checkpoints/)")
-    p.add_argument("--data", required=True, help="dataset directory (data_pipelines.generate / importers)")
-    p.add_argument("--out", required=True, help="cache directory (train/ and val/ are written under it)")
+    p = ArgumentParser(prog="uva-cache", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--vae", required=True, type=cli_path, help="a uva-train-vae workdir (or its checkpoints/)")
+    p.add_argument(
+        "--data", required=True, type=cli_path, help="dataset directory (data_pipelines.generate / importers)"
+    )
+    p.add_argument("--out", required=True, type=cli_path, help="cache directory (train/ and val/ are written under it)")
     p.add_argument("--variants", type=int, default=4, help="augmented copies per train episode")
     p.add_argument("--config", default="configs/uva_pusht.py:small", help="the UVA config whose data.augment to use")
     p.add_argument("--seed", type=int, default=0)
@@ -28,21 +31,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.variants < 0:
         p.error(f"--variants must be >= 0, got {args.variants}")
+    return run("uva-cache", lambda: _cache(args))
 
+
+def _cache(args: argparse.Namespace) -> int:
     from uva_jax.configs_io import load_config
-    from uva_jax.data.episodes import DataError
     from uva_jax.training.cache_latents import build_cache
     from uva_jax.training.inputs import augment_config
 
-    try:
-        aug = augment_config(load_config(args.config).data)
-        out = build_cache(
-            args.vae, args.data, args.out, variants=args.variants, augment=aug, seed=args.seed,
-            progress=not args.no_progress,
-        )  # fmt: skip
-    except (DataError, ValueError, FileNotFoundError) as e:
-        print(f"uva-cache: error: {e}", file=sys.stderr)
-        return 1
+    aug = augment_config(load_config(args.config).data)
+    out = build_cache(
+        args.vae, args.data, args.out, variants=args.variants, augment=aug, seed=args.seed,
+        progress=not args.no_progress,
+    )  # fmt: skip
     print(json.dumps({"latent_cache": out.get("train"), "val_latent_cache": out.get("val")}, indent=1))
     return 0
 

@@ -25,21 +25,20 @@ import dataclasses
 import hashlib
 import json
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-DEFAULT_CONFIG = "configs/uva_pusht.py:paper"
+from uva_jax.cli.common import ArgumentParser, cli_path, run, split_overrides
+
+DEFAULT_CONFIG = "configs/uva_pusht.py:paper"  # the project's config: found from any directory
 
 
 def build_parser() -> argparse.ArgumentParser:
     from uva_jax.convert.official import DEFAULT_KEYS
     from uva_jax.convert.torch_io import READERS
 
-    p = argparse.ArgumentParser(
-        prog="uva-convert", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    p = ArgumentParser(prog="uva-convert", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="kind", required=True)
     helps = {
         "official": "UVA workspace checkpoint (policy EMA) -> full params + normalizers",
@@ -48,8 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     }
     for kind, h in helps.items():
         s = sub.add_parser(kind, help=h, description=h)
-        s.add_argument("--ckpt", required=True, help="torch.save file, .npz or .safetensors")
-        s.add_argument("--out", required=True, help="output checkpoint directory (must not hold a step 0)")
+        s.add_argument("--ckpt", required=True, type=cli_path, help="torch.save file, .npz or .safetensors")
+        s.add_argument(
+            "--out", required=True, type=cli_path, help="output checkpoint directory (must not hold a step 0)"
+        )
         s.add_argument("--config", default=DEFAULT_CONFIG, help=f"target model config (default {DEFAULT_CONFIG})")
         s.add_argument(
             "--key", default=DEFAULT_KEYS[kind], help=f"state dict inside the file (default {DEFAULT_KEYS[kind]})"
@@ -58,11 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--allow-unknown", action="store_true", help="drop source keys with no place in the target")
         if kind == "official":
             s.add_argument("--partial", action="store_true", help="allow target params missing from the checkpoint")
-        s.add_argument("--report", help="also write the conversion report (JSON) here")
+        s.add_argument("--report", type=cli_path, help="also write the conversion report (JSON) here")
         s.add_argument("--no-hash", action="store_true", help="skip the sha256 of the input file")
         s.add_argument("--quiet", action="store_true")
     s = sub.add_parser("inspect", help="list the tensors of a checkpoint")
-    s.add_argument("--ckpt", required=True)
+    s.add_argument("--ckpt", required=True, type=cli_path)
     s.add_argument("--key", default=None, help="state dict inside the file (e.g. state_dicts.ema_model)")
     s.add_argument("--reader", choices=READERS, default="auto")
     s.add_argument("--json", action="store_true", help="print a manifest JSON instead of a table")
@@ -176,32 +177,27 @@ def convert_checkpoint(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args, overrides = build_parser().parse_known_args(argv)
-    bad = [o for o in overrides if not o.startswith("--config.")]
-    if bad:
-        print(f"uva-convert: unknown arguments {bad}", file=sys.stderr)
-        return 2
-    from uva_jax.convert.official import ConversionError
-    from uva_jax.convert.torch_io import CheckpointReadError
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    overrides = split_overrides(parser, rest)
+    return run(f"uva-convert {args.kind}", lambda: _convert(args, overrides))
 
-    try:
-        if args.kind == "inspect":
-            return _inspect(args)
-        report = convert_checkpoint(
-            args.kind,
-            args.ckpt,
-            args.out,
-            config=args.config,
-            overrides=overrides,
-            key=args.key,
-            reader=args.reader,
-            allow_unknown=args.allow_unknown,
-            partial=getattr(args, "partial", False),
-            file_hash=not args.no_hash,
-        )
-    except (ConversionError, CheckpointReadError, FileNotFoundError, FileExistsError, KeyError, ValueError) as e:
-        print(f"uva-convert: error: {e}", file=sys.stderr)
-        return 1
+
+def _convert(args: argparse.Namespace, overrides: Sequence[str]) -> int:
+    if args.kind == "inspect":
+        return _inspect(args)
+    report = convert_checkpoint(
+        args.kind,
+        args.ckpt,
+        args.out,
+        config=args.config,
+        overrides=overrides,
+        key=args.key,
+        reader=args.reader,
+        allow_unknown=args.allow_unknown,
+        partial=getattr(args, "partial", False),
+        file_hash=not args.no_hash,
+    )
     if args.report:
         Path(args.report).write_text(json.dumps(report, indent=1))
     if not args.quiet:

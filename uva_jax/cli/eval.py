@@ -15,6 +15,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from uva_jax.cli.common import ArgumentParser, cli_path, run
+
 
 def default_method_name(model) -> str:
     """The row name of a model in the results tables: ``DP-C``, ``UVA-action`` or ``UVA``."""
@@ -268,10 +270,12 @@ def _mpc_cmd(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="uva-eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = ArgumentParser(prog="uva-eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     q = sub.add_parser("policy", help="closed-loop policy evaluation (MJX or gym-pusht)")
-    q.add_argument("--checkpoint", required=True, help="a checkpoints/ dir (uva-train, uva-convert) or a step dir")
+    q.add_argument(
+        "--checkpoint", required=True, type=cli_path, help="a checkpoints/ dir (uva-train, uva-convert) or a step dir"
+    )
     q.add_argument("--task", default="pusht", choices=["pusht", "pusht_m"])
     q.add_argument("--episodes", type=int, default=50)
     q.add_argument("--seed-start", type=int, default=100000)
@@ -288,7 +292,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     q.add_argument("--backend", default="mjx", choices=["mjx", "gym"])
     q.add_argument("--videos", type=int, default=4, help="rollout videos of the first k episodes")
     q.add_argument("--seed", type=int, default=0, help="policy sampling seed")
-    q.add_argument("--out", default="eval_out")
+    q.add_argument("--out", default="eval_out", type=cli_path)
     q.add_argument("--method", default=None, help="name in the results tables (default: from the checkpoint)")
     q.add_argument(
         "--all-checkpoints",
@@ -297,8 +301,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     q.add_argument("--no-progress", action="store_true")
     v = sub.add_parser("inverse", help="inverse dynamics on held-out windows: action L2 vs baselines")
-    v.add_argument("--checkpoint", required=True, help="a checkpoints/ dir (uva-train) or a step dir")
-    v.add_argument("--data", default=None, help="dataset dir (default: the checkpoint config's data.path)")
+    v.add_argument("--checkpoint", required=True, type=cli_path, help="a checkpoints/ dir (uva-train) or a step dir")
+    v.add_argument(
+        "--data", default=None, type=cli_path, help="dataset dir (default: the checkpoint config's data.path)"
+    )
     v.add_argument("--split", default=None, help="held-out split (default: the config's data.val_split)")
     v.add_argument("--windows", type=int, default=256, help="random held-out windows (0: all)")
     v.add_argument("--baseline-steps", type=int, default=2000, help="two-frame IDM training steps (0: skip)")
@@ -308,11 +314,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     v.add_argument("--num-steps", default=None, help="action diffusion steps (default: the config's)")
     v.add_argument("--n-boot", type=int, default=1000)
     v.add_argument("--seed", type=int, default=0)
-    v.add_argument("--out", default="eval_inverse")
+    v.add_argument("--out", default="eval_inverse", type=cli_path)
     v.add_argument("--no-progress", action="store_true")
     v = sub.add_parser("video", help="video generation on held-out windows: FVD / PSNR / SSIM")
-    v.add_argument("--checkpoint", required=True, help="a checkpoints/ dir (uva-train) or a step dir")
-    v.add_argument("--data", default=None, help="dataset dir (default: the checkpoint config's data.path)")
+    v.add_argument("--checkpoint", required=True, type=cli_path, help="a checkpoints/ dir (uva-train) or a step dir")
+    v.add_argument(
+        "--data", default=None, type=cli_path, help="dataset dir (default: the checkpoint config's data.path)"
+    )
     v.add_argument("--split", default=None, help="held-out split (default: the config's data.val_split)")
     v.add_argument("--clips", type=int, default=256, help="random held-out windows (0: all)")
     v.add_argument("--iters", default="1,8", help="decoding iterations K, comma separated")
@@ -330,12 +338,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     v.add_argument("--n-boot", type=int, default=1000)
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--x0-clip", type=float, default=None, help="override video_head.x0_clip (0: off, as official)")
-    v.add_argument("--out", default="eval_video")
+    v.add_argument("--out", default="eval_video", type=cli_path)
     v.add_argument("--no-progress", action="store_true")
     m = sub.add_parser("mpc", help="two-block forward-dynamics planning (the paper's block-pushing table)")
-    m.add_argument("--base-checkpoint", default=None, help="base policy checkpoint (UVA or DP-C)")
+    m.add_argument("--base-checkpoint", default=None, type=cli_path, help="base policy checkpoint (UVA or DP-C)")
     m.add_argument("--base", default=None, choices=["scripted"], help="scripted: the noisy two-block expert")
-    m.add_argument("--dynamics-checkpoint", default=None, help="UVA checkpoint used as the forward-dynamics model")
+    m.add_argument(
+        "--dynamics-checkpoint", default=None, type=cli_path, help="UVA checkpoint used as the forward-dynamics model"
+    )
     m.add_argument(
         "--dynamics",
         default=None,
@@ -355,18 +365,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     m.add_argument("--other-weight", type=float, default=0.25, help="reward weight of the other block")
     m.add_argument("--videos", type=int, default=0, help="rollout videos of the first k episodes per method")
     m.add_argument("--seed", type=int, default=0, help="policy sampling seed")
-    m.add_argument("--out", default="eval_mpc")
+    m.add_argument("--out", default="eval_mpc", type=cli_path)
     m.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    if args.cmd == "policy":
-        return _policy_cmd(args)
-    if args.cmd == "inverse":
-        return _inverse_cmd(args)
-    if args.cmd == "video":
-        return _video_cmd(args)
-    if args.cmd == "mpc":
-        return _mpc_cmd(args)
-    return 2
+    cmds = {"policy": _policy_cmd, "inverse": _inverse_cmd, "video": _video_cmd, "mpc": _mpc_cmd}
+    return run(f"uva-eval {args.cmd}", lambda: cmds[args.cmd](args))
 
 
 if __name__ == "__main__":

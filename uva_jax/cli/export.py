@@ -12,11 +12,15 @@ import json
 import sys
 from collections.abc import Sequence
 
+from uva_jax.cli.common import ArgumentParser, cli_path, run
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="uva-export", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--checkpoint", required=True, help="checkpoints/ dir (newest readable step) or one step dir")
-    p.add_argument("--out", required=True, help="export directory to write")
+    p = ArgumentParser(prog="uva-export", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument(
+        "--checkpoint", required=True, type=cli_path, help="checkpoints/ dir (newest readable step) or one step dir"
+    )
+    p.add_argument("--out", required=True, type=cli_path, help="export directory to write")
     p.add_argument("--num-steps", default=None, help="action diffusion steps (default: the config's, 100 for PushT)")
     p.add_argument("--temperature", type=float, default=None, help="sampling temperature (default: the config's)")
     p.add_argument("--platforms", default="cpu,cuda", help="comma-separated jax.export platforms (cpu,cuda,rocm,tpu)")
@@ -29,6 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run("uva-export", lambda: _export(args))
+
+
+def _export(args: argparse.Namespace) -> int:
     from uva_jax.serving.export import export_checkpoint
 
     kw = {}
@@ -49,8 +57,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             overwrite=args.overwrite,
             **kw,
         )
-    except (FileExistsError, ValueError) as e:
-        print(f"uva-export: {e}", file=sys.stderr)
+    except FileExistsError as e:
+        print(f"uva-export: error: {e}", file=sys.stderr)
         return 2
     summary = {
         "out": args.out,

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from collections.abc import Sequence
+
+from uva_jax.cli.common import ArgumentParser, run, split_overrides
 
 ROWS = [
     ("encoder blocks", "trunk.encoder_blocks"),
@@ -24,8 +25,10 @@ ROWS = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="uva-info", description=__doc__)
-    p.add_argument("--config", required=True, help="config spec, e.g. configs/uva_pusht.py:paper")
+    p = ArgumentParser(prog="uva-info", description=__doc__)
+    p.add_argument(
+        "--config", required=True, help="config spec, e.g. configs/uva_pusht.py:paper (found from any directory)"
+    )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     return p
 
@@ -58,18 +61,20 @@ def _dp_info(args: argparse.Namespace, mcfg) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args, overrides = build_parser().parse_known_args(argv)
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    overrides = split_overrides(parser, rest)
+    return run("uva-info", lambda: _info(args, overrides))
+
+
+def _info(args: argparse.Namespace, overrides: Sequence[str]) -> int:
     import jax
 
     from uva_jax.configs_io import load_config, model_config
     from uva_jax.models.uva import UVA
     from uva_jax.utils.params import group_counts
 
-    cfg = load_config(args.config, [o for o in overrides if o.startswith("--config.")])
-    bad = [o for o in overrides if not o.startswith("--config.")]
-    if bad:
-        print(f"uva-info: unknown arguments {bad}", file=sys.stderr)
-        return 2
+    cfg = load_config(args.config, overrides)
     mcfg = model_config(cfg)
     if getattr(mcfg, "name", "uva") == "dp_cnn":
         return _dp_info(args, mcfg)

@@ -18,16 +18,19 @@ from typing import Any
 
 import numpy as np
 
+from uva_jax.cli.common import ArgumentParser, cli_path, run
 from uva_jax.serving.server import DEFAULT_MAX_FRAME_BYTES, PolicyServer, power_of_two_sizes, spec_from_metadata
 
 logger = logging.getLogger("uva_jax.serve")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="uva-serve", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = ArgumentParser(prog="uva-serve", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--export", metavar="DIR", help="export directory (uva-export / serving.export)")
-    src.add_argument("--checkpoint", metavar="DIR", help="training checkpoint directory (in-process Policy)")
+    src.add_argument("--export", metavar="DIR", type=cli_path, help="export directory (uva-export / serving.export)")
+    src.add_argument(
+        "--checkpoint", metavar="DIR", type=cli_path, help="training checkpoint directory (in-process Policy)"
+    )
     p.add_argument("--host", default="0.0.0.0", help="bind address (default 0.0.0.0)")
     p.add_argument("--port", type=int, default=8000, help="port (default 8000; 0 = any free port)")
     p.add_argument("--max-batch", type=int, default=16, help="most requests per inference call (default 16)")
@@ -94,6 +97,10 @@ def _example_from_metadata(metadata: Mapping[str, Any], spec: Mapping[str, Any] 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run("uva-serve", lambda: _serve_cmd(args))
+
+
+def _serve_cmd(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

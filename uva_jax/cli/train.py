@@ -16,28 +16,28 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from uva_jax.cli.common import ArgumentParser, cli_path, run, split_overrides
 from uva_jax.training import distributed
 
 
 def parse(argv: Sequence[str] | None):
-    p = argparse.ArgumentParser(prog="uva-train", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--config", required=True, help="configs/FILE.py[:ARG]")
-    p.add_argument("--workdir", required=True)
+    p = ArgumentParser(prog="uva-train", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--config", required=True, help="configs/FILE.py[:ARG] (the project's configs: from any directory)")
+    p.add_argument("--workdir", required=True, type=cli_path, help="checkpoints, metrics, config.json (resumes)")
     distributed.add_cli_args(p)
     p.add_argument("--stop-at", type=int, default=None, help="stop at this step (checkpointed) before num_steps")
     p.add_argument("--no-eval", action="store_true", help="no MJX rollout evaluation during training")
     args, rest = p.parse_known_args(argv)
     distributed.check_cli_args(p, args)
-    overrides = []
-    for r in rest:
-        if not r.startswith("--config."):
-            p.error(f"unknown argument {r!r} (overrides look like --config.train.batch_size=64)")
-        overrides.append(r)
-    return args, overrides
+    return args, split_overrides(p, rest)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args, overrides = parse(argv)
+    return run("uva-train", lambda: _train(args, overrides))
+
+
+def _train(args: argparse.Namespace, overrides: Sequence[str]) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import jax
 

@@ -17,19 +17,24 @@ import json
 import sys
 from collections.abc import Sequence
 
+from uva_jax.cli.common import ArgumentParser, cli_path, run, unknown_arguments
 from uva_jax.training import distributed
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="uva-train-vae",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Overrides: --config.train.steps=5000 --config.optim.lr=2e-4 --config.loss.disc_weight=0.5 ...",
     )
     p.add_argument("--config", required=True, help="config spec, e.g. configs/vae_pusht.py:small")
-    p.add_argument("--data", required=True, help="dataset directory (data_pipelines.generate / importers)")
-    p.add_argument("--workdir", required=True, help="output directory: checkpoints, metrics.jsonl, samples")
+    p.add_argument(
+        "--data", required=True, type=cli_path, help="dataset directory (data_pipelines.generate / importers)"
+    )
+    p.add_argument(
+        "--workdir", required=True, type=cli_path, help="output directory: checkpoints, metrics.jsonl, samples"
+    )
     p.add_argument("--json", action="store_true", help="print the final metrics as JSON")
     distributed.add_cli_args(p)
     return p
@@ -40,23 +45,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     args, overrides = parser.parse_known_args(argv)
     bad = [o for o in overrides if not o.startswith("--config.")]
     if bad:
-        print(f"uva-train-vae: unknown arguments {bad}", file=sys.stderr)
+        print(f"uva-train-vae: error: {unknown_arguments(parser, bad)}", file=sys.stderr)
         return 2
     distributed.check_cli_args(parser, args)
+    return run("uva-train-vae", lambda: _train_vae(args, overrides))
+
+
+def _train_vae(args: argparse.Namespace, overrides: Sequence[str]) -> int:
     distributed.initialize_from_args(args)
 
     import jax
 
     from uva_jax.configs_io import load_config
-    from uva_jax.data.episodes import DataError
     from uva_jax.training.vae_trainer import train_vae
 
-    try:
-        cfg = load_config(args.config, overrides)
-        result = train_vae(cfg, args.data, args.workdir)
-    except (DataError, FloatingPointError, ValueError, KeyError, FileNotFoundError) as e:
-        print(f"uva-train-vae: error: {e}", file=sys.stderr)
-        return 1
+    cfg = load_config(args.config, overrides)
+    result = train_vae(cfg, args.data, args.workdir)
     if args.json and jax.process_index() == 0:
         print(json.dumps(result, indent=2, default=str))
     return 0
