@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import importlib
 import os
 import sys
 from collections.abc import Callable, Iterable, Sequence
@@ -65,16 +66,26 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def user_errors() -> tuple[type[BaseException], ...]:
-    """The exceptions that describe a fixable input (imported only when something went wrong)."""
-    from uva_jax.configs_io import ConfigError
-    from uva_jax.data.episodes import DataError
-    from uva_jax.utils.checkpoints import CheckpointError
+def _project_errors() -> tuple[type[BaseException], ...]:
+    """The project's error types, imported only when something went wrong and only those whose
+    modules load (uva-serve runs an export without jax, so without the checkpoint module)."""
+    out: list[type[BaseException]] = []
+    for module, name in (
+        ("uva_jax.configs_io", "ConfigError"),
+        ("uva_jax.data.episodes", "DataError"),
+        ("uva_jax.utils.checkpoints", "CheckpointError"),
+    ):
+        try:
+            out.append(getattr(importlib.import_module(module), name))
+        except ImportError:
+            continue
+    return tuple(out)
 
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions that describe a fixable input."""
     return (
-        ConfigError,
-        DataError,
-        CheckpointError,
+        *_project_errors(),
         FileNotFoundError,
         FileExistsError,
         NotADirectoryError,
