@@ -5,6 +5,7 @@ initialised, e.g. stage 2's new action head when starting from the stage-1 video
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Mapping
 from typing import Any
 
@@ -55,7 +56,7 @@ def summarize(report: Mapping[str, list[str]]) -> str:
     )
 
 
-def vae_provenance(init_checkpoint: str | Any) -> str:
+def vae_provenance(init_checkpoint: str | os.PathLike) -> str:
     """Whether the VAE in an ``init_from`` checkpoint was trained: "checkpoint" when that run loaded
     one (its own ``train.vae_checkpoint``, or a converted official checkpoint) or it cannot be told
     (it started from another ``init_from``), "inherited-random" when that run trained on a random VAE."""
