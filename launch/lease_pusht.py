@@ -93,7 +93,7 @@ def pipeline(a: argparse.Namespace) -> int:
     if not (data / "metadata.json").exists():
         ts = time.time()
         rc = _run([py, "-m", "data_pipelines.generate", "--task", "pusht", "--episodes", str(a.episodes), "--batch",
-                   str(a.gen_batch), "--seed", "0", "--out", str(data), "--overwrite"], ROOT / "data.log")  # fmt: skip
+                   str(a.gen_batch), "--seed", "0", "--top-k", str(a.top_k), "--out", str(data), "--overwrite"], ROOT / "data.log")  # fmt: skip
         _progress("data", rc=rc, seconds=round(time.time() - ts, 1))
         if rc:
             return rc
@@ -268,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budget-s", type=float, default=1380, help="whole pipeline, from its start")
     p.add_argument("--episodes", type=int, default=2000)
     p.add_argument("--gen-batch", type=int, default=1000)
+    p.add_argument("--top-k", type=int, default=1, help="expert contact choice (1 = unimodal demos, learn sooner)")
     p.add_argument("--vae-config", default="configs/vae_pusht.py:small")
     p.add_argument("--vae-s", type=float, default=180)
     p.add_argument("--vae-steps", type=int, default=200_000)

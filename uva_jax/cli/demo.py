@@ -33,16 +33,24 @@ def _log(msg: str) -> None:
     print(f"[uva-demo] {msg}", flush=True)
 
 
-def generate_data(out: Path, episodes: int, seed: int, max_steps: int) -> dict[str, Any]:
+def generate_data(
+    out: Path, episodes: int, seed: int, max_steps: int, top_k: int = 1, batch: int = 64
+) -> dict[str, Any]:
+    """``episodes`` MJX expert demonstrations. ``top_k`` 1: the expert always takes its best contact
+    (one behaviour per state, what a small model learns from few demos); 3 is the generator's
+    default (a multimodal expert, as human demonstrations are)."""
     from data_pipelines.generate import GENERATOR_VERSION, generate_episodes
     from data_pipelines.writer import write_dataset
 
     stats: dict[str, int] = {}
-    eps = generate_episodes("pusht", episodes, seed=seed, batch=min(episodes, 32), max_steps=max_steps, stats=stats)
+    eps = generate_episodes(
+        "pusht", episodes, seed=seed, batch=min(episodes, batch), max_steps=max_steps, stats=stats, top_k=top_k
+    )
     meta = {
         "task": "pusht",
         "generator": "data_pipelines.generate (MJX scripted expert), via uva-demo",
         "generator_version": GENERATOR_VERSION,
+        "expert_top_k": top_k,
         "seed": seed,
         "fps": 10,
         "action_units": "absolute agent target position (px, 512x512 workspace)",
@@ -319,6 +327,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--episodes", type=int, default=None, help="expert demonstrations to generate")
     p.add_argument("--max-steps", type=int, default=300, help="expert episode budget (steps)")
+    p.add_argument("--expert-top-k", type=int, default=1, help="expert contact choice among its k best (1: its best)")
     p.add_argument("--vae-config", default="configs/vae_pusht.py:tiny")
     p.add_argument("--vae-steps", type=int, default=None)
     p.add_argument("--cache-variants", type=int, default=None, help="augmented copies per episode in the latent cache")
@@ -356,7 +365,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         meta = json.loads((data / "metadata.json").read_text())
         info["data"] = {"counts": meta.get("counts"), **meta.get("generation_stats", {})}
     else:
-        info["data"] = generate_data(data, args.episodes, args.seed, args.max_steps)
+        info["data"] = generate_data(data, args.episodes, args.seed, args.max_steps, top_k=args.expert_top_k)
     done("data")
 
     stage("vae")
