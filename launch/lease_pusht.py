@@ -93,7 +93,8 @@ def pipeline(a: argparse.Namespace) -> int:
     if not (data / "metadata.json").exists():
         ts = time.time()
         rc = _run([py, "-m", "data_pipelines.generate", "--task", "pusht", "--episodes", str(a.episodes), "--batch",
-                   str(a.gen_batch), "--seed", "0", "--top-k", str(a.top_k), "--out", str(data), "--overwrite"], ROOT / "data.log")  # fmt: skip
+                   str(a.gen_batch), "--seed", "0", "--top-k", str(a.top_k), "--out", str(data), "--overwrite"],
+                  ROOT / "data.log")  # fmt: skip
         _progress("data", rc=rc, seconds=round(time.time() - ts, 1))
         if rc:
             return rc
