@@ -20,7 +20,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check uva_jax configs launch data_pipelines tests benchmarks docs
 
 test: $(STAMP)
-	@set +e; $(PY) -m pytest -q -n 2 --dist loadfile --durations=15 $(PYTEST_ARGS) tests; rc=$$?; \
+	@set +e; $(PY) -m pytest -q -n 2 --dist loadfile --durations=40 $(PYTEST_ARGS) tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; exit 0; fi; exit $$rc
 
 # The oldest versions we support: the GPU device image's (jax 0.11.2). Same pins otherwise.

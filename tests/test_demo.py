@@ -14,6 +14,7 @@ def test_demo_end_to_end(tmp_path):
     out = tmp_path / "demo"
     argv = ["--out", str(out), "--episodes", "6", "--vae-steps", "4", "--uva-steps", "4"]
     argv += ["--eval-episodes", "2", "--eval-max-steps", "4", "--video-clips", "2"]
+    argv += ["--set", "model.mode_dispatch=masked"]  # the five modes in one program: a faster compile
     assert main(argv) == 0
     info = json.loads((out / "metrics.json").read_text())
     assert sum(info["data"]["counts"].values()) == 6
@@ -24,7 +25,9 @@ def test_demo_end_to_end(tmp_path):
         assert (out / f).is_file(), f
     assert list((out / "rollouts").glob("rollout_*"))
     text = (out / "report.md").read_text()
-    assert "mean score" in text and "does not solve PushT" in text
+    assert "mean score" in text and "does not solve PushT" in text and "holding the agent still" in text
+    assert 0.0 <= info["policy"]["hold_still"]["mean_score"] <= 1.0
+    assert "another window" in text and info["uva"]["conditioning"]["shuffled"] > 0  # the gap is reported
 
 
 def test_loss_plot_without_matplotlib(tmp_path, monkeypatch):

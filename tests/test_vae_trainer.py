@@ -212,7 +212,11 @@ def test_configs_match_their_uva_models():
         vt.check_uva_compat(c.vae, c.uva_config)
     small = vt.parse_config(load_config(str(ROOT / "configs/vae_pusht.py:small")))
     assert small.vae.resolution == 128 and small.vae.ch == 32
-    assert small.optim.lr == 1e-4 and (small.optim.b1, small.optim.b2) == (0.5, 0.9)
+    # short-run recipe (docs/FIDELITY.md): L2 reconstruction at a larger lr; LDM's Adam betas kept
+    assert small.optim.lr == 5e-4 and (small.optim.b1, small.optim.b2) == (0.5, 0.9)
+    assert (small.loss.l1_weight, small.loss.l2_weight) == (0.0, 1.0)
+    paper = vt.parse_config(load_config(str(ROOT / "configs/vae_pusht.py:paper")))
+    assert paper.optim.lr == 1e-4 and paper.loss.l1_weight > 0
 
 
 def test_clear_errors(dataset, tmp_path):

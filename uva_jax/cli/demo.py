@@ -1,20 +1,25 @@
 """``make demo`` / ``uva-demo``: the whole UVA pipeline on PushT at CPU scale, in ~10 minutes.
 
 1. **Data**: PushT expert demonstrations generated in MJX (``data_pipelines.generate``; 96x96
-   frames, absolute-position actions), written as a dataset with a held-out split.
+   frames, absolute-position actions; the expert takes its best contact, ``--expert-top-k 1``),
+   written as a dataset with a held-out split.
 2. **VAE**: the tiny KL autoencoder trained on those frames (``uva-train-vae``,
-   ``configs/vae_pusht.py:tiny``); reconstruction PSNR reported.
-3. **UVA**: the tiny UVA (``configs/uva_pusht.py:tiny``, 96x96 inputs) trained on the demos with that
-   VAE frozen (``uva-train``: all five task modes, EMA, checkpoints, metrics).
-4. **Evaluation**: the EMA policy in vectorised MJX envs on fixed seeds (``uva-eval policy``'s
-   runner): mean score, success rate, rollout videos; and video generation on held-out windows
-   (``uva-eval video``'s code, FVD off for speed): a predicted-vs-real strip, PSNR / SSIM.
-5. **Report**: ``demo_out/report.md`` with the numbers, ``loss.png`` (training curves) and the
+   ``configs/vae_pusht.py:tiny``, L2 reconstruction); PSNR reported beside the mean frame's.
+3. **Latents**: every frame encoded once by the frozen VAE (``uva-cache``), so UVA trains from
+   the stored moments (``--no-cache``: encode in every step).
+4. **UVA**: the tiny UVA (``configs/uva_pusht.py:tiny``, 96x96 inputs) trained on the demos with that
+   VAE frozen (``uva-train``: all five task modes, EMA, checkpoints, metrics, the conditioning gap).
+5. **Evaluation**: the EMA policy in vectorised MJX envs on fixed seeds (``uva-eval policy``'s
+   runner): mean score, success rate, rollout videos, and holding still on the same seeds; video
+   generation on held-out windows (``uva-eval video``'s code, FVD off for speed): a
+   predicted-vs-real strip, PSNR / SSIM.
+6. **Report**: ``demo_out/report.md`` with the numbers, ``loss.png`` (training curves) and the
    videos.
 
-At this size the policy does not solve PushT (the tiny model sees ~10 minutes of CPU training);
-the same commands scale up: ``--episodes 2000 --uva-config configs/uva_pusht.py:small
---vae-config configs/vae_pusht.py:small --uva-steps 30000`` on a GPU.
+At this size the policy beats holding still (about 0.2 against 0.1 mean score) but does not solve
+PushT (a tiny model, 64 demonstrations, ~10 minutes of CPU training); the same commands scale up:
+``--episodes 2000 --uva-config configs/uva_pusht.py:small --vae-config configs/vae_pusht.py:small
+--uva-steps 30000`` on a GPU.
 """
 
 from __future__ import annotations
@@ -80,8 +85,9 @@ def build_latents(data: Path, vae: Path, out: Path, spec: str, variants: int) ->
     from uva_jax.training.inputs import augment_config
 
     aug = augment_config(load_config(spec).data)
-    paths = build_cache(vae, data, out, variants=variants if aug is not None else 0, augment=aug)
-    return {"variants": variants, "paths": paths}
+    variants = variants if aug is not None else 0
+    paths = build_cache(vae, data, out, variants=variants, augment=aug)
+    return {"variants": variants, "paths": {**paths, "augmented": variants > 0}}
 
 
 def train_uva(
@@ -91,7 +97,7 @@ def train_uva(
     spec: str,
     steps: int,
     overrides: Sequence[str],
-    cache: dict[str, str] | None = None,
+    cache: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     from uva_jax.configs_io import load_config
     from uva_jax.training.trainer import train
@@ -105,11 +111,15 @@ def train_uva(
         "train.eval_every=0",
         "train.sample_every=0",
         "train.tensorboard=False",
+        "train.log_every=100",
+        "train.optim.warmup_steps=200",
     ]
     if cache:
         ov.append(f"data.latent_cache={cache['train']}")
         if "val" in cache:
             ov.append(f"data.val_latent_cache={cache['val']}")
+        if not cache.get("augmented", True):
+            ov.append("data.augment.enabled=False")  # the cache holds the un-augmented latents only
     ov += list(overrides)
     if "tiny" in spec:
         ov.insert(0, "model.image_size=96")  # the env's frames; the model resizes them for its VAE
@@ -136,10 +146,11 @@ def read_metrics(path: Path) -> tuple[list[dict], list[dict]]:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # ~10 minutes on 2 CPU cores (2026-12-21): see docs/RESULTS.md "make demo"
-    "demo": dict(episodes=64, vae_steps=600, cache_variants=2, uva_steps=4000, eval_episodes=16),
-    # ~1 hour on 2 CPU cores
-    "cpu-hour": dict(episodes=192, vae_steps=1500, cache_variants=4, uva_steps=24000, eval_episodes=50),
+    # ~10 minutes on 2 CPU cores (2026-12-21, docs/RESULTS.md "make demo"): 64 demos of the
+    # unimodal expert, the L2 VAE for 800 steps, UVA from the latent cache (no augmentation)
+    "demo": dict(episodes=64, vae_steps=800, cache_variants=0, uva_steps=5000, eval_episodes=16),
+    # ~25 minutes on 2 CPU cores: 3x the demos, 2x the UVA steps, 50 seeds
+    "cpu-hour": dict(episodes=192, vae_steps=800, cache_variants=0, uva_steps=10000, eval_episodes=50),
 }
 
 
@@ -303,9 +314,11 @@ def report(out: Path, info: dict[str, Any]) -> str:
     lines += [
         "",
         "## What to expect",
-        "The tiny model trained for minutes on a CPU does not solve PushT (expect a low mean score, "
-        "blurry predicted frames); the point is that every stage runs end to end. The same pipeline "
-        "at scale: `python -m data_pipelines.generate --task pusht --episodes 2000 --out data/pusht`, "
+        "At this size (a tiny model, 64 demonstrations, minutes of CPU training) the policy uses its "
+        "observation (a clear shuffled-history gap above) and moves the block, but does not solve PushT: "
+        "expect a mean score around 0.2 against about 0.1 for holding still, no successes, and blurry "
+        'predicted frames (docs/RESULTS.md "make demo"). The same pipeline at scale: '
+        "`python -m data_pipelines.generate --task pusht --episodes 2000 --top-k 1 --out data/pusht`, "
         "`uva-train-vae --config configs/vae_pusht.py:small --data data/pusht --workdir runs/vae`, "
         "`uva-train --config configs/uva_pusht.py:small --workdir runs/uva --config.data.path=data/pusht "
         "--config.train.vae_checkpoint=runs/vae`, `uva-eval policy --checkpoint runs/uva/checkpoints`.",
