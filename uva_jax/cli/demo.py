@@ -147,9 +147,9 @@ def read_metrics(path: Path) -> tuple[list[dict], list[dict]]:
 
 PRESETS: dict[str, dict[str, Any]] = {
     # ~10 minutes on 2 CPU cores (2026-12-21, docs/RESULTS.md "make demo"): 64 demos of the
-    # unimodal expert, the L2 VAE for 800 steps, UVA from the latent cache (no augmentation)
-    "demo": dict(episodes=64, vae_steps=800, cache_variants=0, uva_steps=5000, eval_episodes=16),
-    # ~25 minutes on 2 CPU cores: 3x the demos, 2x the UVA steps, 50 seeds
+    # unimodal expert, the L2 VAE for 500 steps, UVA from the latent cache (no augmentation)
+    "demo": dict(episodes=64, vae_steps=500, cache_variants=0, uva_steps=3000, eval_episodes=16),
+    # ~20 minutes on 2 CPU cores: 3x the demos, more VAE and UVA steps, 50 seeds
     "cpu-hour": dict(episodes=192, vae_steps=800, cache_variants=0, uva_steps=10000, eval_episodes=50),
 }
 
@@ -336,7 +336,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--preset",
         default="demo",
         choices=sorted(PRESETS),
-        help="sizes of every stage: demo (~10 min on 2 CPU cores) or cpu-hour (~1 h); flags below override",
+        help="sizes of every stage: demo (~10 min on 2 CPU cores) or cpu-hour (~20 min); flags below override",
     )
     p.add_argument("--episodes", type=int, default=None, help="expert demonstrations to generate")
     p.add_argument("--max-steps", type=int, default=300, help="expert episode budget (steps)")
