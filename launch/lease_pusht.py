@@ -16,7 +16,8 @@ params and the evaluation outputs), so a lease cut short still returns what it m
 Stages (progress lines go to ``ROOT/progress.jsonl`` as they happen):
 
 1. ``data_pipelines.generate``: ``--episodes`` MJX expert demonstrations (deterministic in the seed).
-2. ``uva-train-vae`` (``--vae-config``) for ``--vae-s`` seconds (``train.time_limit_s``).
+2. ``uva-train-vae`` (``--vae-config``) for ``--vae-s`` seconds (``train.time_limit_s``); with
+   ``--cache-variants N`` (N >= 0) then ``uva-cache``: UVA trains from stored VAE moments.
 3. ``uva-train`` (``--uva-config``) of every variant at once on the one GPU (one process each, the
    GPU memory split between them), each for what is left of the budget less the evaluation reserve;
    MJX rollouts on the 50 Diffusion-Policy test seeds every ``--eval-every`` steps (in-training).
@@ -108,6 +109,20 @@ def pipeline(a: argparse.Namespace) -> int:
     if rc:
         return rc
 
+    cache_ov: list[str] = []
+    if a.cache_variants >= 0:  # encode every frame once: UVA then trains without the VAE encoder
+        ts = time.time()
+        cache = run / "latents"
+        rc = _run([py, "-m", "uva_jax.cli.cache", "--vae", str(vae_wd), "--data", str(data), "--out", str(cache),
+                   "--variants", str(a.cache_variants), "--config", a.uva_config, "--no-progress"],
+                  ROOT / "cache.log")  # fmt: skip
+        _progress("latents", rc=rc, seconds=round(time.time() - ts, 1), variants=a.cache_variants)
+        if rc:
+            return rc
+        cache_ov = [f"--config.data.latent_cache={cache / 'train'}", f"--config.data.val_latent_cache={cache / 'val'}"]
+        if a.cache_variants == 0:
+            cache_ov.append("--config.data.augment.enabled=False")  # the cache holds un-augmented latents only
+
     variants = parse_variants(a.variant)
     uva_s = left() - a.eval_reserve_s - a.pack_reserve_s
     frac = max(0.1, min(0.9, 0.9 / len(variants)))
@@ -120,7 +135,7 @@ def pipeline(a: argparse.Namespace) -> int:
                f"--config.data.path={data}", f"--config.train.vae_checkpoint={vae_wd}",
                f"--config.train.num_steps={a.uva_steps}", f"--config.train.time_limit_s={uva_s:.0f}",
                f"--config.train.eval_every={a.eval_every}", f"--config.train.eval_episodes={a.eval_episodes}",
-               "--config.train.progress=False", "--config.train.tensorboard=False", *ov]  # fmt: skip
+               "--config.train.progress=False", "--config.train.tensorboard=False", *cache_ov, *ov]  # fmt: skip
         log = open(ROOT / f"uva_{name}.log", "a")
         log.write(f"$ {' '.join(cmd)}\n")
         log.flush()
@@ -274,6 +289,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vae-s", type=float, default=180)
     p.add_argument("--vae-steps", type=int, default=200_000)
     p.add_argument("--vae-set", action="append", default=[], help="--config.x=y for uva-train-vae")
+    p.add_argument("--cache-variants", type=int, default=-1,
+                   help="uva-cache with N augmented copies per episode before UVA; -1 = off")  # fmt: skip
     p.add_argument("--uva-config", default="configs/uva_pusht.py:small")
     p.add_argument("--uva-steps", type=int, default=30_000)
     p.add_argument("--variant", action="append", default=[], help="NAME=override;override (repeatable)")
