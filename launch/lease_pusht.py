@@ -22,10 +22,14 @@ Stages (progress lines go to ``ROOT/progress.jsonl`` as they happen):
    GPU memory split between them), each for what is left of the budget less the evaluation reserve;
    MJX rollouts on the 50 Diffusion-Policy test seeds every ``--eval-every`` steps (in-training).
 4. ``uva-eval policy`` on the final EMA params of every variant (50 seeds, MJX, this GPU).
-5. Pack: every variant's newest checkpoint (EMA params + meta only) into <= 15.9 MiB parts.
+5. Pack: every variant's newest checkpoint (EMA params + meta only) into <= 15.9 MiB parts, one
+   set per variant; ``report --fetch NAME`` brings back another variant's set.
 
 A variant is ``NAME=override;override`` (``--config.`` prefixes added), e.g.
-``--variant "lr3e4=train.optim.lr=3e-4" --variant "lr1e3=train.optim.lr=1e-3"``.
+``--variant "lr3e4=train.optim.lr=3e-4" --variant "lr1e3=train.optim.lr=1e-3"``; the override
+``config=SPEC`` trains that variant from another config on the same data (the baselines:
+``--variant "dpc=config=configs/dp_pusht.py:small"`` -- no VAE --,
+``--variant "uva_action=config=configs/uva_pusht.py:small,action_only=1"``).
 """
 
 from __future__ import annotations
@@ -68,14 +72,29 @@ def _run(cmd: list[str], log: Path, timeout: float | None = None, env: dict | No
             return 124
 
 
-def parse_variants(specs: list[str]) -> dict[str, list[str]]:
-    out: dict[str, list[str]] = {}
+def parse_variants(specs: list[str], default_config: str = "") -> dict[str, tuple[str, list[str]]]:
+    """``NAME=override;override`` -> {NAME: (config, ["--config.override", ...])}; an override
+    ``config=SPEC`` trains that variant from another config file (e.g. ``configs/dp_pusht.py:small``)."""
+    out: dict[str, tuple[str, list[str]]] = {}
     for s in specs or ["default="]:
         name, _, rest = s.partition("=")
         if not name or not name.replace("_", "").isalnum():
             raise SystemExit(f"lease_pusht: variant name {name!r} must be letters/digits/_ (spec {s!r})")
-        out[name] = [f"--config.{o.strip()}" for o in rest.split(";") if o.strip()]
+        if name in out:
+            raise SystemExit(f"lease_pusht: variant {name!r} given twice")
+        cfg, ov = default_config, []
+        for o in (o.strip() for o in rest.split(";")):
+            if o.startswith("config="):
+                cfg = o[len("config=") :]
+            elif o:
+                ov.append(f"--config.{o}")
+        out[name] = (cfg, ov)
     return out
+
+
+def uses_vae(config: str) -> bool:
+    """Whether a variant's model reads the frozen VAE (UVA) or the frames themselves (DP-C)."""
+    return "dp_pusht" not in config
 
 
 def pipeline(a: argparse.Namespace) -> int:
@@ -84,7 +103,8 @@ def pipeline(a: argparse.Namespace) -> int:
     py = sys.executable
     data, run = ROOT / "data", ROOT / "run"
     run.mkdir(parents=True, exist_ok=True)
-    _progress("start", budget_s=a.budget_s, variants=list(parse_variants(a.variant)))
+    variants = parse_variants(a.variant, a.uva_config)
+    _progress("start", budget_s=a.budget_s, variants={k: [c, *o] for k, (c, o) in variants.items()})
     try:
         subprocess.run(["nvidia-smi", "--query-gpu=name,memory.total", "--format=csv,noheader"],
                        stdout=open(ROOT / "card.txt", "w"), check=False)  # fmt: skip
@@ -123,19 +143,18 @@ def pipeline(a: argparse.Namespace) -> int:
         if a.cache_variants == 0:
             cache_ov.append("--config.data.augment.enabled=False")  # the cache holds un-augmented latents only
 
-    variants = parse_variants(a.variant)
     uva_s = left() - a.eval_reserve_s - a.pack_reserve_s
     frac = max(0.1, min(0.9, 0.9 / len(variants)))
     env = dict(_env(), XLA_PYTHON_CLIENT_MEM_FRACTION=f"{frac:.2f}")
     procs = {}
     ts = time.time()
-    for name, ov in variants.items():
+    for name, (cfg, ov) in variants.items():
         wd = run / f"uva_{name}"
-        cmd = [py, "-m", "uva_jax.cli.train", "--config", a.uva_config, "--workdir", str(wd),
-               f"--config.data.path={data}", f"--config.train.vae_checkpoint={vae_wd}",
+        vae_ov = [f"--config.train.vae_checkpoint={vae_wd}", *cache_ov] if uses_vae(cfg) else []
+        cmd = [py, "-m", "uva_jax.cli.train", "--config", cfg, "--workdir", str(wd), f"--config.data.path={data}",
                f"--config.train.num_steps={a.uva_steps}", f"--config.train.time_limit_s={uva_s:.0f}",
                f"--config.train.eval_every={a.eval_every}", f"--config.train.eval_episodes={a.eval_episodes}",
-               "--config.train.progress=False", "--config.train.tensorboard=False", *cache_ov, *ov]  # fmt: skip
+               "--config.train.progress=False", "--config.train.tensorboard=False", *vae_ov, *ov]  # fmt: skip
         log = open(ROOT / f"uva_{name}.log", "a")
         log.write(f"$ {' '.join(cmd)}\n")
         log.flush()
@@ -152,21 +171,36 @@ def pipeline(a: argparse.Namespace) -> int:
             for p in procs.values():
                 p.terminate()
 
+    evals, ts = {}, time.time()  # every variant's final evaluation at once (the GPU is shared again)
     for name in variants:
         ck = run / f"uva_{name}" / "checkpoints"
         if not ck.is_dir() or left() < a.pack_reserve_s + 30:
             continue
-        ts = time.time()
         out = ROOT / f"eval_{name}"
-        rc = _run([py, "-m", "uva_jax.cli.eval", "policy", "--checkpoint", str(ck), "--episodes", str(a.eval_episodes),
-                   "--videos", "1", "--no-progress", "--out", str(out)], ROOT / f"eval_{name}.log",
-                  timeout=max(30.0, left() - a.pack_reserve_s))  # fmt: skip
-        _progress("eval", variant=name, rc=rc, seconds=round(time.time() - ts, 1), **_eval_summary(out))
+        cmd = [py, "-m", "uva_jax.cli.eval", "policy", "--checkpoint", str(ck), "--episodes", str(a.eval_episodes),
+               "--videos", "1", "--no-progress", "--out", str(out)]  # fmt: skip
+        log = open(ROOT / f"eval_{name}.log", "a")
+        log.write(f"$ {' '.join(cmd)}\n")
+        log.flush()
+        evals[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=HERE), out)
+    while evals:
+        time.sleep(5)
+        for name, (p, out) in list(evals.items()):
+            if p.poll() is None and left() < a.pack_reserve_s:
+                p.kill()
+                p.wait()
+            if p.poll() is not None:
+                _progress("eval", variant=name, rc=p.returncode, seconds=round(time.time() - ts, 1),
+                          **_eval_summary(out))  # fmt: skip
+                del evals[name]
 
-    pack = ROOT / "pack"
-    shutil.rmtree(pack, ignore_errors=True)
-    rc = _run([py, "launch/ckpt_parts.py", "pack", str(run), str(pack), "--latest-only", "--serving-only",
-               "--part-mib", "15.9", "--max-parts", "5"], ROOT / "pack.log")  # fmt: skip
+    rc = 0  # one packed set per variant (its newest EMA params + meta): a call brings back one set
+    shutil.rmtree(ROOT / "pack", ignore_errors=True)
+    for name in variants:
+        wd = run / f"uva_{name}"
+        if wd.is_dir():
+            rc |= _run([py, "launch/ckpt_parts.py", "pack", str(wd), str(ROOT / "pack" / name), "--latest-only",
+                        "--serving-only", "--part-mib", "15.9", "--max-parts", "5"], ROOT / "pack.log")  # fmt: skip
     _progress("done", rc=rc, seconds_total=round(time.time() - t0, 1))
     return rc
 
@@ -189,8 +223,8 @@ def _vae_summary(wd: Path) -> dict:
 
 def _uva_summary(wd: Path) -> dict:
     recs = _jsonl(wd / "metrics.jsonl")
-    evals = [{"step": r["step"], **{k: v for k, v in r.items() if k.startswith("eval/")}} for r in recs
-             if any(k.startswith("eval/") for k in r)]  # fmt: skip
+    evals = [{k: r[k] for k in ("step", "mean_score", "success_rate") if k in r} for r in recs
+             if r.get("split") == "eval"]  # fmt: skip
     train = [r for r in recs if "loss" in r and "steps_per_s" in r]
     return {"step": train[-1]["step"] if train else 0, "evals": evals,
             "steps_per_s": train[-1].get("steps_per_s") if train else None}  # fmt: skip
@@ -233,7 +267,11 @@ def _alive() -> bool:
         return False
 
 
-def report(done_only: bool = True) -> int:
+def report(done_only: bool = True, fetch: str = "") -> int:
+    """Print the progress and copy into $OUT what exists: progress, metrics, the card; once done,
+    the evaluations and the packed checkpoint of the variant ``fetch`` (default: the first one) in
+    ``$OUT/pack_NAME/`` (``python launch/ckpt_parts.py unpack pack_NAME RUN_DIR``). A call returns at
+    most 8 files, so each further variant's set comes back with one more ``report --fetch NAME``."""
     out = Path(os.environ.get("OUT", "/tmp/out"))
     out.mkdir(parents=True, exist_ok=True)
     for line in (ROOT / "progress.jsonl").read_text().splitlines() if (ROOT / "progress.jsonl").exists() else []:
@@ -261,12 +299,19 @@ def report(done_only: bool = True) -> int:
             for p in sorted((ROOT / "run").glob("uva_*/eval")):
                 tar.add(p, arcname=f"{p.parent.name}_train_eval")
         files["evals.tar.gz"] = ROOT / "evals.tar.gz"
-        for part in sorted((ROOT / "pack").glob("run.tar*")):
-            files[part.name] = part
+        names = sorted(p.name for p in (ROOT / "pack").iterdir()) if (ROOT / "pack").is_dir() else []
+        start = next((r for r in _jsonl(ROOT / "progress.jsonl") if r.get("stage") == "start"), {})
+        name = fetch or next((v for v in start.get("variants", {}) if v in names), names[0] if names else "")
+        if fetch and fetch not in names:
+            print(f"lease_pusht: no packed variant {fetch!r} (packed: {names})")
+        for part in sorted((ROOT / "pack" / name).glob("run.tar*")) if name else []:
+            files[f"pack_{name}/{part.name}"] = part
     for name, src in files.items():
         if src.exists():
+            (out / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy(src, out / name)
-    print(f"[lease] alive={_alive()} done={_done()} files={sorted(p.name for p in out.iterdir())}")
+    got = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    print(f"[lease] alive={_alive()} done={_done()} files={got}")
     return 0
 
 
@@ -274,7 +319,7 @@ def wait(a: argparse.Namespace) -> int:
     t0 = time.time()
     while time.time() - t0 < a.max_s and _alive() and not _done():
         time.sleep(5)
-    return report()
+    return report(fetch=a.fetch)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -300,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pack-reserve-s", type=float, default=40)
     p.add_argument("--settle-s", type=float, default=20)
     p.add_argument("--max-s", type=float, default=540)
+    p.add_argument("--fetch", default="", help="wait/report: the variant whose packed checkpoint comes back")
     a = p.parse_args(argv)
     if a.command == "start":
         return start(a, argv[1:])
@@ -307,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
         return pipeline(a)
     if a.command == "wait":
         return wait(a)
-    return report()
+    return report(fetch=a.fetch)
 
 
 if __name__ == "__main__":

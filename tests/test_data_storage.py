@@ -299,12 +299,12 @@ def test_trainer_adopts_the_datasets_frame_size(tmp_path):
     the dataset's size (no param shape depends on it), so the checkpoint serves what envs render."""
     from uva_jax.configs_io import load_config
     from uva_jax.training.inputs import dataset_frame_size
-    from uva_jax.training.trainer import _adopt_frame_size
+    from uva_jax.training.trainer import adopt_frame_size
 
     write_dataset(_episodes(4, size=24), tmp_path / "d", metadata={}, val_ratio=0.0)
     cfg = load_config("configs/uva_pusht.py:tiny", [f"data.path={tmp_path / 'd'}"])
     assert dataset_frame_size(cfg.data) == 24 and cfg.model.image_size == 32
-    out = _adopt_frame_size(cfg)
+    out = adopt_frame_size(cfg)
     assert out.model.image_size == 24 and cfg.model.image_size == 32  # a copy
     cfg.data.path = ""
-    assert dataset_frame_size(cfg.data) is None and _adopt_frame_size(cfg) is cfg
+    assert dataset_frame_size(cfg.data) is None and adopt_frame_size(cfg) is cfg

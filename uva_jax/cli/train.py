@@ -45,9 +45,9 @@ def _train(args: argparse.Namespace, overrides: Sequence[str]) -> int:
 
     from uva_jax.configs_io import load_config, model_config
     from uva_jax.models.registry import build_model
-    from uva_jax.training.trainer import train
+    from uva_jax.training.trainer import adopt_frame_size, train
 
-    cfg = load_config(args.config, overrides)
+    cfg = adopt_frame_size(load_config(args.config, overrides))  # the in-training evaluator's model too
     evaluators = []
     t = cfg.train
     rollouts = cfg.model.get("predict_action", True) and cfg.task in ("pusht", "pusht_m")

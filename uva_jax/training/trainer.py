@@ -239,7 +239,7 @@ def _write_samples(setup: Setup, params: Any, batch: Mapping[str, np.ndarray], s
     imageio.mimsave(out / f"step_{step:08d}.gif", [(f * 255).astype(np.uint8) for f in strip], duration=0.4, loop=0)
 
 
-def _adopt_frame_size(cfg: Any) -> Any:
+def adopt_frame_size(cfg: Any) -> Any:
     """``model.image_size`` is the size of the frames the policy is given (the model resizes them
     to ``vae.resolution``); it is no parameter shape. Trained on a dataset of other frames, the
     checkpoint would serve a layout the envs do not render: take the dataset's size, and say so."""
@@ -269,7 +269,7 @@ def train(
     cfg = resolve_paths(cfg.copy_and_resolve_references())
     t = cfg.train
     cfg = _resolve_vae_scale(cfg)
-    cfg = _adopt_frame_size(cfg)
+    cfg = adopt_frame_size(cfg)
     setup = Setup(cfg, mesh)
     model_cfg = setup.model_cfg
     seed = int(cfg.get("seed", 0))
