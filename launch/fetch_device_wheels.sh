@@ -15,7 +15,11 @@ pkgs=(ml_collections absl-py PyYAML tqdm pytest pluggy iniconfig pytest-xdist ex
   # data loading / checkpointed iterators (uva_jax.data, uva_jax.training); protobuf is in the image
   grain array_record portpicker
   # jax.export serialisation (uva_jax.serving.export)
-  flatbuffers)
+  flatbuffers
+  # the dataset writer (data_pipelines.writer: TFDS splits / ArrayRecord); pyarrow, psutil, requests,
+  # wrapt, attrs, six and protobuf are in the image
+  tensorflow-datasets dm-tree immutabledict simple-parsing docstring_parser tensorflow-metadata
+  googleapis-common-protos termcolor toml)
 args=()
 for p in "${pkgs[@]}"; do
   pin=$(grep -i -E "^${p//-/[-_]}==" constraints.txt || true)
@@ -24,4 +28,7 @@ done
 "$py" -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
   --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux_2_24_x86_64 \
   --platform manylinux_2_27_x86_64 --platform manylinux_2_28_x86_64 --platform any -d "$dest" "${args[@]}"
+# promise (a tensorflow-datasets requirement) is published as an sdist only: build its pure-python wheel
+pin=$(grep -i -E "^promise==" constraints.txt || echo promise)
+"$py" -m pip wheel -q --no-deps -w "$dest" "$pin"
 ls "$dest"

@@ -238,6 +238,12 @@ def _eval_summary(out: Path) -> dict:
     return {}
 
 
+PREFLIGHT = (
+    "import tensorflow_datasets.core.splits, array_record, grain, mujoco.mjx, brax, ml_collections, tqdm, "
+    "data_pipelines.generate, uva_jax.cli.train, uva_jax.cli.train_vae, uva_jax.cli.cache, uva_jax.cli.eval"
+)
+
+
 def start(a: argparse.Namespace, argv: list[str]) -> int:
     ROOT.mkdir(parents=True, exist_ok=True)
     if (ROOT / "pipeline.pid").exists():
@@ -247,6 +253,11 @@ def start(a: argparse.Namespace, argv: list[str]) -> int:
     if wheels:
         subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-index", "--no-deps", "--no-compile",
                         "--target", "/tmp/site", *wheels], check=False)  # fmt: skip
+    pre = subprocess.run([sys.executable, "-c", PREFLIGHT], env=_env(), cwd=HERE, capture_output=True, text=True)
+    if pre.returncode:  # a package the image lacks: say so now, not minutes into the lease
+        print(f"lease_pusht: preflight imports failed (carry .wheels from launch/fetch_device_wheels.sh):\n"
+              f"{pre.stderr[-2000:]}")  # fmt: skip
+        return 1
     log = open(ROOT / "pipeline.log", "a")
     p = subprocess.Popen([sys.executable, __file__, "pipeline", *argv], stdout=log, stderr=subprocess.STDOUT,
                          env=_env(), cwd=HERE, start_new_session=True)  # fmt: skip
