@@ -1,6 +1,8 @@
 """Generate the paper-table section of docs/RESULTS.md from evaluation run directories.
 
     python docs/make_results.py --runs RUNS_DIR [RUNS_DIR ...] [--write docs/RESULTS.md]
+    python docs/make_results.py --write docs/RESULTS.md --summary docs/results/summary.json \
+        --curves docs/images/pusht_curves.png          # from the committed GPU results (docs/results)
 
 Every JSON the ``uva-eval`` commands write is found under the given directories (recursively) and
 classified by its fields, so the layout of the run directories is free:
@@ -329,11 +331,118 @@ def write_section(path: Path, section: str) -> None:
     path.write_text(text)
 
 
+# headline names of docs/results/summary.json: (method, task, backend) of a lease's final evaluation
+HEADLINES = {
+    ("UVA", "pusht", "mjx"): "pusht_uva_mean_score",
+    ("UVA", "pusht", "gym"): "pusht_uva_gym_mean_score",
+    ("DP-C", "pusht", "mjx"): "pusht_dpc_mean_score",
+    ("UVA-action", "pusht", "mjx"): "pusht_uva_action_mean_score",
+    ("UVA", "pusht_m", "mjx"): "pushtm_uva_mean_score",
+    ("DP-C", "pusht_m", "mjx"): "pushtm_dpc_mean_score",
+}
+
+
+def _leases(results: Path) -> list[tuple[Path, dict[str, Any]]]:
+    """Every committed lease result (a folder with ``run_info.json``, as launch/lease_pusht.py returns
+    it), oldest date first."""
+    out = [(p.parent, d) for p in sorted(results.rglob("run_info.json")) if (d := _load(p)) and "variants" in d]
+    return sorted(out, key=lambda x: (x[1].get("date", ""), str(x[0])))
+
+
+def headline_summary(results: Path) -> dict[str, dict[str, Any]]:
+    """``{NAME: {"value", "card", "date", "command"}}`` from the committed raw JSON under ``results``:
+    each lease's final evaluations (``eval_*/summary.json``) by :data:`HEADLINES`, and the GPU-minutes
+    of its UVA run (every stage up to and including its own training and evaluation; the variants of
+    one lease share the GPU, so each is charged the whole wall time). A later date replaces an earlier."""
+    out: dict[str, dict[str, Any]] = {}
+    for folder, info in _leases(results):
+        base = {"card": info.get("card", "?"), "date": info.get("date", "?"), "command": info.get("command", "?")}
+        for p in sorted(folder.glob("eval_*/summary.json")):
+            d = _load(p)
+            if not d or "mean_score" not in d:
+                continue
+            name = HEADLINES.get((d.get("method", "UVA"), d.get("task"), d.get("backend")))
+            if name:
+                out[name] = {"value": round(float(d["mean_score"]), 4), **base}
+        uva = info["variants"].get("uva")
+        if uva and uva.get("train_s"):
+            stages = sum(float(v or 0) for v in info.get("stages", {}).values())
+            ev = float((uva.get("final_eval") or {}).get("seconds") or 0)
+            out["pusht_uva_gpu_minutes"] = {"value": round((stages + float(uva["train_s"]) + ev) / 60, 1), **base}
+    return out
+
+
+def curves(results: Path) -> dict[str, list[tuple[int, float]]]:
+    """Score vs samples seen of every lease variant: the in-training evaluations, then the final one."""
+    out: dict[str, list[tuple[int, float]]] = {}
+    for folder, info in _leases(results):
+        bundle = _load(folder / "metrics_bundle.json") or {}
+        for name, v in info["variants"].items():
+            bs = int(v.get("batch_size") or 0)
+            recs = [r for r in bundle.get(f"uva_{name}", []) if r.get("split") == "eval" and "mean_score" in r]
+            pts = [(int(r["step"]) * bs, float(r["mean_score"])) for r in recs]
+            fe = v.get("final_eval") or {}
+            if fe.get("mean_score") is not None and v.get("steps"):
+                pts.append((int(v["steps"]) * bs, float(fe["mean_score"])))
+            if pts and bs:
+                out[f"{name} ({info.get('card', '?')}, {info.get('date', '?')})"] = pts
+    return out
+
+
+def plot_curves(series: dict[str, list[tuple[int, float]]], out: Path, hold_still: float | None = None) -> None:
+    """Mean score (0..1) against samples seen, one line per run, drawn with PIL (no matplotlib)."""
+    from PIL import Image, ImageDraw
+
+    w, h, pad = 760, 420, 56
+    img = Image.new("RGB", (w, h), "white")
+    d = ImageDraw.Draw(img)
+    xmax = max((x for v in series.values() for x, _ in v), default=1) or 1
+
+    def xy(x: float, y: float) -> tuple[float, float]:
+        return pad + x / xmax * (w - 2 * pad), h - pad - y * (h - 2 * pad)
+
+    d.rectangle([pad, pad, w - pad, h - pad], outline="black")
+    for y in (0.0, 0.25, 0.5, 0.75, 1.0):
+        d.line([xy(0, y), xy(xmax, y)], fill="#dddddd")
+        d.text((pad - 30, xy(0, y)[1] - 6), f"{y:.2f}", fill="black")
+    for i in range(5):
+        x = xmax * i / 4
+        d.text((xy(x, 0)[0] - 12, h - pad + 6), f"{x / 1000:.0f}k", fill="black")
+    d.text((w // 2 - 50, h - pad + 24), "samples seen", fill="black")
+    d.text((pad, pad - 22), "mean score, 50 DP test seeds (MJX PushT)", fill="black")
+    if hold_still is not None:
+        d.line([xy(0, hold_still), xy(xmax, hold_still)], fill="#999999", width=1)
+        d.text((w - pad - 120, xy(0, hold_still)[1] - 14), f"hold still {hold_still:.2f}", fill="#777777")
+    colors = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]
+    for i, (name, pts) in enumerate(series.items()):
+        c = colors[i % len(colors)]
+        pts = sorted(pts)
+        if len(pts) > 1:
+            d.line([xy(*p) for p in pts], fill=c, width=2)
+        for p in pts:
+            x, y = xy(*p)
+            d.ellipse([x - 3, y - 3, x + 3, y + 3], fill=c)
+        d.text((pad + 10, pad + 8 + 14 * i), name, fill=c)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    img.save(out)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", nargs="+", required=True, help="directories holding uva-eval / uva-train outputs")
+    p.add_argument("--runs", nargs="+", default=["docs/results"], help="directories of uva-eval / uva-train outputs")
     p.add_argument("--write", default=None, help="replace the generated section of this markdown file")
+    p.add_argument("--summary", default=None, help="write the headline figures of --results here (JSON)")
+    p.add_argument("--results", default="docs/results", help="the committed raw JSON of the GPU runs")
+    p.add_argument("--curves", default=None, help="draw score vs samples seen of every lease run (PNG)")
+    p.add_argument("--hold-still", type=float, default=None, help="the hold-still score, drawn as a line")
     a = p.parse_args(argv)
+    if a.summary:
+        summ = headline_summary(Path(a.results))
+        Path(a.summary).write_text(json.dumps(summ, indent=1, sort_keys=True) + "\n")
+        print(f"wrote {a.summary}: {len(summ)} headline figure(s)")
+    if a.curves:
+        plot_curves(curves(Path(a.results)), Path(a.curves), a.hold_still)
+        print(f"wrote {a.curves}")
     section = render(collect(a.runs), a.runs)
     if a.write:
         write_section(Path(a.write), section)

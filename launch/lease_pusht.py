@@ -104,7 +104,8 @@ def pipeline(a: argparse.Namespace) -> int:
     data, run = ROOT / "data", ROOT / "run"
     run.mkdir(parents=True, exist_ok=True)
     variants = parse_variants(a.variant, a.uva_config)
-    _progress("start", budget_s=a.budget_s, variants={k: [c, *o] for k, (c, o) in variants.items()})
+    _progress("start", budget_s=a.budget_s, variants={k: [c, *o] for k, (c, o) in variants.items()},
+              argv=sys.argv[2:])  # fmt: skip
     try:
         subprocess.run(["nvidia-smi", "--query-gpu=name,memory.total", "--format=csv,noheader"],
                        stdout=open(ROOT / "card.txt", "w"), check=False)  # fmt: skip
@@ -278,6 +279,30 @@ def _alive() -> bool:
         return False
 
 
+def run_info() -> dict:
+    """What docs/make_results.py needs beside the metrics: the card, the date, the command, and per
+    variant its config, batch size, steps, training seconds and final evaluation."""
+    prog = _jsonl(ROOT / "progress.jsonl")
+    start = next((r for r in prog if r.get("stage") == "start"), {})
+    card = (ROOT / "card.txt").read_text().strip().split(",")[0] if (ROOT / "card.txt").exists() else "?"
+    info: dict = {
+        "card": card,
+        "date": time.strftime("%Y-%m-%d", time.gmtime(start.get("t", time.time()))),
+        "command": "python launch/lease_pusht.py start " + " ".join(start.get("argv", [])),
+        "stages": {r["stage"]: r.get("seconds") for r in prog if r.get("stage") in ("data", "vae", "latents")},
+        "variants": {},
+    }
+    for name, spec in start.get("variants", {}).items():
+        cfg_f, v = ROOT / "run" / f"uva_{name}" / "config.json", {"config": spec[0], "overrides": spec[1:]}
+        if cfg_f.exists():
+            v["batch_size"] = json.loads(cfg_f.read_text()).get("train", {}).get("batch_size")
+        done = next((r for r in prog if r.get("stage") == "uva" and r.get("variant") == name), {})
+        ev = next((r for r in prog if r.get("stage") == "eval" and r.get("variant") == name), {})
+        v.update(steps=done.get("step"), train_s=done.get("seconds"), final_eval=ev or None)
+        info["variants"][name] = v
+    return info
+
+
 def report(done_only: bool = True, fetch: str = "") -> int:
     """Print the progress and copy into $OUT what exists: progress, metrics, the card; once done,
     the evaluations and the packed checkpoint of the variant ``fetch`` (default: the first one) in
@@ -298,6 +323,7 @@ def report(done_only: bool = True, fetch: str = "") -> int:
     for ev in sorted(ROOT.glob("eval_*")):
         if ev.is_dir() and (ev / "summary.json").exists():
             bundle[ev.name] = json.loads((ev / "summary.json").read_text())
+    bundle["run_info"] = run_info()
     (ROOT / "metrics_bundle.json").write_text(json.dumps(bundle))
     files["metrics_bundle.json"] = ROOT / "metrics_bundle.json"
     if _done():

@@ -88,3 +88,45 @@ def test_tables_from_run_dirs(tmp_path):
     mr.main(["--runs", str(runs), "--write", str(out)])  # replaces, does not duplicate
     text = out.read_text()
     assert text.count(mr.BEGIN) == 1 and text.startswith("# Results\n\nhand-written text")
+
+
+def _lease(folder: Path, date: str, scores: dict[str, float]) -> None:
+    """A lease result as launch/lease_pusht.py returns it: run_info, metrics bundle, final evals."""
+    methods = {"uva": "UVA", "dpc": "DP-C", "uva_action": "UVA-action"}
+    variants = {}
+    bundle = {}
+    for name, score in scores.items():
+        _summary(folder / f"eval_{name}", mean_score=score, method=methods[name])
+        variants[name] = {"config": "c", "batch_size": 32, "steps": 4000, "train_s": 600.0,
+                          "final_eval": {"mean_score": score, "seconds": 60.0}}  # fmt: skip
+        bundle[f"uva_{name}"] = [{"step": 2000, "split": "eval", "mean_score": score / 2},
+                                 {"step": 2000, "split": "train", "loss": 1.0}]  # fmt: skip
+    info = {"card": "NVIDIA H200", "date": date, "command": "python launch/lease_pusht.py start ...",
+            "stages": {"data": 60.0, "vae": 120.0, "latents": 30.0}, "variants": variants}  # fmt: skip
+    (folder / "run_info.json").write_text(json.dumps(info))
+    (folder / "metrics_bundle.json").write_text(json.dumps(bundle))
+
+
+def test_headline_summary_and_curves(tmp_path):
+    mr = _mod()
+    res = tmp_path / "results"
+    _lease(res / "a", "2026-12-20", {"uva": 0.1, "dpc": 0.2})
+    _lease(res / "b", "2026-12-21", {"uva": 0.3, "uva_action": 0.05})
+    s = mr.headline_summary(res)
+    # the later lease replaces the earlier figure; figures of the earlier one stay where not replaced
+    assert s["pusht_uva_mean_score"] == {"value": 0.3, "card": "NVIDIA H200", "date": "2026-12-21",
+                                         "command": "python launch/lease_pusht.py start ..."}  # fmt: skip
+    assert s["pusht_dpc_mean_score"]["value"] == 0.2 and s["pusht_dpc_mean_score"]["date"] == "2026-12-20"
+    assert s["pusht_uva_action_mean_score"]["value"] == 0.05
+    assert s["pusht_uva_gpu_minutes"]["value"] == round((60 + 120 + 30 + 600 + 60) / 60, 1)
+    assert all(set(v) == {"value", "card", "date", "command"} for v in s.values())
+    c = mr.curves(res)
+    assert c["uva (NVIDIA H200, 2026-12-21)"] == [(64000, 0.15), (128000, 0.3)]  # step x batch size
+    out = tmp_path / "curves.png"
+    mr.plot_curves(c, out, hold_still=0.1)
+    from PIL import Image
+
+    assert Image.open(out).size == (760, 420)
+    # the CLI writes both, and the policy table reads the same folder
+    assert mr.main(["--runs", str(res), "--summary", str(tmp_path / "s.json"), "--results", str(res)]) == 0
+    assert json.loads((tmp_path / "s.json").read_text()) == s
