@@ -157,7 +157,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 def conditioning_gap(rec: dict[str, Any]) -> dict[str, float]:
     """Policy-mode validation loss with the true history vs another window's (the trainer's val)."""
     true, shuf = float(rec["loss/policy"]), float(rec["loss/policy_shuffled_history"])
-    return {"step": int(rec["step"]), "true": true, "shuffled": shuf, "gap": shuf - true}
+    gap = float(rec.get("policy_gap", shuf - true))  # the trainer's: both losses over the same batches
+    return {"step": int(rec["step"]), "true": shuf - gap, "shuffled": shuf, "gap": gap}
 
 
 def plot_losses(records: list[dict], out: Path, keys: Sequence[str] = ("loss", "video_loss", "action_loss")) -> bool:

@@ -508,7 +508,7 @@ def _validate(setup: Setup, state: TrainState, val: list[dict[str, np.ndarray]])
             policy = fns["policy"]
             g = diagnostics.conditioning_gap(model, params, batches, loss_fn=lambda p, b, k: policy(p, b, k)["loss"])
             out["loss/policy_shuffled_history"] = g["shuffled"]
-            out["policy_gap"] = g["shuffled"] - out["loss/policy"]
+            out["policy_gap"] = g["gap"]  # both losses over the same batches (windows of >= 2)
     return out
 
 
