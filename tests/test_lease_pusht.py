@@ -1,0 +1,62 @@
+"""launch/lease_pusht.py: variant specs (another config per variant for the baselines) and the
+run_info that docs/make_results.py reads."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _mod():
+    spec = importlib.util.spec_from_file_location("lease_pusht", ROOT / "launch" / "lease_pusht.py")
+    m = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(m)
+    return m
+
+
+def test_variants_with_their_own_config():
+    lp = _mod()
+    v = lp.parse_variants(
+        ["uva=", "uva_action=config=configs/uva_pusht.py:small,action_only=1",
+         "dpc=config=configs/dp_pusht.py:small;train.batch_size=64"],
+        "configs/uva_pusht.py:small",
+    )  # fmt: skip
+    assert v == {
+        "uva": ("configs/uva_pusht.py:small", []),
+        "uva_action": ("configs/uva_pusht.py:small,action_only=1", []),
+        "dpc": ("configs/dp_pusht.py:small", ["--config.train.batch_size=64"]),
+    }
+    assert lp.uses_vae(v["uva_action"][0]) and not lp.uses_vae(v["dpc"][0])  # DP-C gets no VAE / latent cache
+    assert lp.parse_variants([], "c") == {"default": ("c", [])}
+    with pytest.raises(SystemExit, match="given twice"):
+        lp.parse_variants(["a=", "a=x=1"], "c")
+    with pytest.raises(SystemExit, match="letters/digits"):
+        lp.parse_variants(["a-b="], "c")
+
+
+def test_run_info(tmp_path, monkeypatch):
+    lp = _mod()
+    monkeypatch.setattr(lp, "ROOT", tmp_path)
+    prog = [
+        {"t": 1797887615.4, "stage": "start", "variants": {"uva": ["configs/uva_pusht.py:small"]},
+         "argv": ["--episodes", "2000"]},
+        {"t": 1797887718.7, "stage": "data", "rc": 0, "seconds": 103.3},
+        {"t": 1797887900.0, "stage": "uva", "variant": "uva", "rc": 0, "seconds": 980.0, "step": 6000},
+        {"t": 1797889035.6, "stage": "eval", "variant": "uva", "rc": 0, "seconds": 90.0, "mean_score": 0.15},
+    ]  # fmt: skip
+    (tmp_path / "progress.jsonl").write_text("".join(json.dumps(r) + "\n" for r in prog))
+    (tmp_path / "card.txt").write_text("NVIDIA H200, 143771 MiB\n")
+    (tmp_path / "run" / "uva_uva").mkdir(parents=True)
+    (tmp_path / "run" / "uva_uva" / "config.json").write_text(json.dumps({"train": {"batch_size": 32}}))
+    info = lp.run_info()
+    assert info["card"] == "NVIDIA H200" and info["date"] == "2026-12-21"
+    assert info["command"] == "python launch/lease_pusht.py start --episodes 2000"
+    assert info["stages"] == {"data": 103.3}
+    u = info["variants"]["uva"]
+    assert (u["config"], u["batch_size"], u["steps"], u["train_s"]) == ("configs/uva_pusht.py:small", 32, 6000, 980.0)
+    assert u["final_eval"]["mean_score"] == 0.15
