@@ -45,6 +45,18 @@ class DecodeError(ValueError):
     """A msgpack map claims to be an array/scalar but its descriptor is invalid."""
 
 
+_MAX_DTYPE_CHARS = 64  # longer dtype strings are refused unparsed (the longest valid ones are ~30 characters)
+_MAX_QUOTE = 120  # characters of received text an error message quotes
+
+
+def _quote(value: Any) -> str:
+    """``repr(value)``, cut to ``_MAX_QUOTE`` characters (errors must not echo unbounded input)."""
+    if isinstance(value, list | tuple) and len(value) > 16:
+        value = [*value[:16], "..."]
+    s = repr(value)
+    return s if len(s) <= _MAX_QUOTE else f"{s[:_MAX_QUOTE]}... ({len(s)} chars)"
+
+
 def _check_dtype(dtype: np.dtype, where: str) -> np.dtype:
     if dtype.kind in UNSUPPORTED_DTYPE_KINDS:
         raise ValueError(f"unsupported dtype {dtype.str!r} ({dtype}) {where}: object, void and complex are refused")
@@ -77,10 +89,12 @@ def _parse_dtype(raw: Any) -> np.dtype:
         raw = raw.decode("ascii", "replace")
     if not isinstance(raw, str):
         raise DecodeError(f"array dtype must be a string, got {type(raw).__name__}")
+    if len(raw) > _MAX_DTYPE_CHARS:
+        raise DecodeError(f"invalid dtype {_quote(raw)}: longer than {_MAX_DTYPE_CHARS} characters")
     try:
         dtype = np.dtype(raw)
     except Exception as e:  # np.dtype raises TypeError/ValueError/SyntaxError on junk
-        raise DecodeError(f"invalid dtype {raw!r}: {e}") from None
+        raise DecodeError(f"invalid dtype {_quote(raw)}: {_quote(str(e))}") from None
     try:
         return _check_dtype(dtype, "in received array")
     except ValueError as e:
@@ -91,7 +105,7 @@ def _decode_array(obj: dict) -> np.ndarray:
     dtype = _parse_dtype(_get(obj, b"dtype"))
     shape = _get(obj, b"shape")
     if not isinstance(shape, list | tuple) or not all(type(d) is int and d >= 0 for d in shape):
-        raise DecodeError(f"array shape must be a list of non-negative ints, got {shape!r}")
+        raise DecodeError(f"array shape must be a list of non-negative ints, got {_quote(shape)}")
     if len(shape) > 64:
         raise DecodeError(f"array has {len(shape)} dimensions (at most 64 are supported)")
     data = _get(obj, b"data")
@@ -113,7 +127,7 @@ def _decode_scalar(obj: dict) -> np.generic:
     try:
         return dtype.type(data)
     except Exception as e:
-        raise DecodeError(f"cannot make a {dtype} scalar from {data!r}: {e}") from None
+        raise DecodeError(f"cannot make a {dtype} scalar from {_quote(data)}: {_quote(str(e))}") from None
 
 
 def decode_hook(obj: dict) -> Any:

@@ -21,8 +21,13 @@ Differences from openpi:
   instead) -- and the connection stays open (openpi's server sends a traceback text frame and closes). A frame over
   ``max_frame_bytes`` is refused by websockets itself, which closes that connection with code 1009 and a reason
   naming the sizes; other clients are unaffected;
-* a policy may publish ``input_spec`` (name -> (shape without batch, dtype)); requests are then checked against it,
-  cast with ``same_kind`` casting (float64 -> float32 is fine, float -> uint8 is refused) and extra keys are dropped.
+* a policy may publish ``input_spec`` (name -> (shape without batch, dtype)); requests are then checked against it
+  (accepted dtypes: :mod:`uva_jax.serving.validation`) and extra keys are dropped.
+
+Hostile input (issue 26): a frame is decoded in a worker thread under :class:`~uva_jax.serving.limits.FrameLimits`
+derived from the spec (map / list / string sizes, total elements, nesting depth), so no frame can stall other
+clients; a client that stops reading its replies is disconnected (:mod:`uva_jax.serving.flow`); error messages are
+capped at ``MAX_ERROR_CHARS``; duplicate ``Authorization`` headers are refused with 401.
 """
 
 from __future__ import annotations
@@ -46,10 +51,23 @@ import websockets
 import websockets.asyncio.server as ws_server
 
 from uva_jax.serving import msgpack_numpy
+from uva_jax.serving.flow import ConnectionGuard, SlowClient
+from uva_jax.serving.limits import FrameLimits, clip, limits_for_spec
+from uva_jax.serving.validation import (
+    Dim,
+    InvalidRequest,
+    Spec,
+    decode_request,
+    normalize_spec,
+    validate_observation,
+)
 
 __all__ = [
     "BatchPolicy",
     "DEFAULT_MAX_FRAME_BYTES",
+    "DEFAULT_MAX_UNSENT_BYTES",
+    "DEFAULT_SEND_TIMEOUT_S",
+    "FrameLimits",
     "InvalidRequest",
     "PolicyServer",
     "decode_request",
@@ -61,18 +79,24 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 DEFAULT_MAX_FRAME_BYTES = 64 * 2**20
+DEFAULT_MAX_UNSENT_BYTES = 4 * 2**20  # per connection, beyond the reply being sent
+DEFAULT_SEND_TIMEOUT_S = 10.0  # a reply the client does not take within this closes the connection
+MAX_QUEUED_FRAMES = 2  # received frames websockets buffers per connection before it stops reading the socket
+MAX_ERROR_CHARS = 1000  # longest error message sent or logged
+
+
+def check_api_key(api_key: str | None) -> str | None:
+    """``api_key`` itself, or ValueError for a key that could not be matched reliably: empty, or with leading /
+    trailing whitespace or control characters (HTTP drops whitespace around header values, see the README)."""
+    if api_key is None:
+        return None
+    if not api_key or api_key != api_key.strip() or not api_key.isprintable():
+        raise ValueError("api_key must be a non-empty string without leading/trailing whitespace or control characters")
+    return api_key
 
 
 class BatchPolicy(Protocol):
     def infer_batch(self, obs: dict[str, np.ndarray], seed: int | None = None) -> dict[str, Any]: ...
-
-
-class InvalidRequest(ValueError):
-    """A request the server refuses; ``error_type`` is sent to the client with the message."""
-
-    def __init__(self, message: str, error_type: str = "InvalidObservation") -> None:
-        super().__init__(message)
-        self.error_type = error_type
 
 
 @dataclasses.dataclass
@@ -85,122 +109,10 @@ class _Request:
 
 
 def _error_reply(message: str, error_type: str, text: bool = False) -> bytes | str:
+    message = clip(message, MAX_ERROR_CHARS)
     if text:  # openpi's error frame type: its stock client raises on a text frame
         return f"{error_type}: {message}"
     return msgpack_numpy.packb({"error": message, "error_type": error_type})
-
-
-Dim = int | tuple[int, ...] | None  # a size, a set of allowed sizes, or any size
-Spec = dict[str, tuple[tuple[Dim, ...], np.dtype]]
-
-
-def _norm_dim(d: Any) -> Dim:
-    if d is None:
-        return None
-    if isinstance(d, list | tuple | set | frozenset):
-        return tuple(int(x) for x in d)
-    return int(d)
-
-
-def _normalize_spec(spec: Mapping[str, Any] | None) -> Spec | None:
-    if spec is None:
-        return None
-    out = {}
-    for name, entry in spec.items():
-        if hasattr(entry, "shape") and hasattr(entry, "dtype"):
-            shape, dtype = entry.shape, entry.dtype
-        else:
-            shape, dtype = entry
-        out[str(name)] = (tuple(_norm_dim(d) for d in shape), np.dtype(dtype))
-    return out
-
-
-def _dim_ok(want: Dim, got: int) -> bool:
-    return want is None or (got in want if isinstance(want, tuple) else got == want)
-
-
-def _shape_str(shape: Sequence[Dim]) -> str:
-    def one(d: Dim) -> str:
-        return "*" if d is None else "|".join(map(str, d)) if isinstance(d, tuple) else str(d)
-
-    return "(" + ", ".join(one(d) for d in shape) + ("," if len(shape) == 1 else "") + ")"
-
-
-def _as_array(name: str, value: Any) -> np.ndarray:
-    if isinstance(value, np.ndarray):
-        arr = value
-    elif isinstance(value, np.generic | bool | int | float | str | list):
-        try:
-            arr = np.asarray(value)
-        except Exception as e:
-            raise InvalidRequest(f"observation {name!r}: cannot convert to an array: {e}") from None
-    else:
-        raise InvalidRequest(
-            f"observation {name!r} has unsupported type {type(value).__name__} (expected a numpy array)"
-        )
-    if arr.dtype.kind in msgpack_numpy.UNSUPPORTED_DTYPE_KINDS:
-        raise InvalidRequest(f"observation {name!r} has unsupported dtype {arr.dtype}", "InvalidDtype")
-    return arr
-
-
-def _check_finite(name: str, arr: np.ndarray) -> None:
-    if arr.dtype.kind == "f" and arr.size and not np.isfinite(arr).all():
-        n_nan, n_inf = int(np.isnan(arr).sum()), int(np.isinf(arr).sum())
-        raise InvalidRequest(
-            f"observation {name!r} contains non-finite values ({n_nan} NaN, {n_inf} inf)", "NonFiniteValue"
-        )
-
-
-def validate_observation(obs: Any, spec: Spec | None) -> dict:
-    """Check a decoded request; return the dict of arrays to batch (raises :class:`InvalidRequest`)."""
-    if not isinstance(obs, dict):
-        raise InvalidRequest(f"observation must be a msgpack map (dict), got {type(obs).__name__}", "InvalidMessage")
-    bad_keys = [k for k in obs if not isinstance(k, str)]
-    if bad_keys:
-        raise InvalidRequest(f"observation keys must be strings, got {bad_keys[:3]!r}", "InvalidMessage")
-    if spec is None:
-        if not obs:
-            raise InvalidRequest("observation is empty", "InvalidMessage")
-        out = {k: _as_array(k, v) for k, v in obs.items()}
-        for k, a in out.items():
-            _check_finite(k, a)
-        return out
-    missing = [k for k in spec if k not in obs]
-    if missing:
-        raise InvalidRequest(
-            f"observation is missing key(s) {missing} (expected {sorted(spec)}, got {sorted(obs)})", "MissingKey"
-        )
-    out = {}
-    for name, (shape, dtype) in spec.items():
-        arr = _as_array(name, obs[name])
-        if arr.ndim != len(shape) or not all(_dim_ok(w, g) for w, g in zip(shape, arr.shape, strict=True)):
-            raise InvalidRequest(
-                f"observation {name!r} has shape {_shape_str(arr.shape)}, expected {_shape_str(shape)} "
-                "(one example, without batch dimension)",
-                "InvalidShape",
-            )
-        if arr.dtype != dtype:
-            if not np.can_cast(arr.dtype, dtype, casting="same_kind"):
-                raise InvalidRequest(
-                    f"observation {name!r} has dtype {arr.dtype}, expected {dtype} (no same-kind cast)", "InvalidDtype"
-                )
-            arr = arr.astype(dtype)
-        _check_finite(name, arr)
-        out[name] = arr
-    return out
-
-
-def decode_request(message: bytes | str, spec=None) -> dict[str, np.ndarray]:
-    """Frame -> validated observation dict (raises :class:`InvalidRequest`)."""
-    if isinstance(message, str):
-        raise InvalidRequest("got a text frame; send the observation as a binary msgpack frame", "InvalidMessage")
-    try:
-        obs = msgpack_numpy.unpackb(message)
-    except msgpack_numpy.DecodeError as e:
-        raise InvalidRequest(f"invalid array in request: {e}", "InvalidArray") from None
-    except Exception as e:  # msgpack raises ValueError/ExtraData/FormatError/StackError/TypeError/...
-        raise InvalidRequest(f"malformed msgpack ({type(e).__name__}: {e})", "MalformedMessage") from None
-    return validate_observation(obs, spec)
 
 
 def _signature(obs: Mapping[str, np.ndarray]) -> tuple:
@@ -244,6 +156,10 @@ class PolicyServer:
         text_errors: send error replies as a text frame ``"ErrorType: message"`` (default; openpi's stock client
             raises on a text frame) or, when False, as a msgpack ``{"error", "error_type"}`` map (openpi's client
             would hand that back as if it were an action dict). The connection stays open either way.
+        frame_limits: structure limits of a request frame; default derived from the input spec
+            (:func:`~uva_jax.serving.limits.limits_for_spec`).
+        max_unsent_bytes: a connection with more reply bytes buffered (beyond the reply being sent) is closed.
+        send_timeout_s: a connection whose client does not take a reply within this is closed (None: never).
     """
 
     def __init__(
@@ -261,6 +177,9 @@ class PolicyServer:
         seed: int | None = None,
         input_spec: Mapping[str, Any] | None = None,
         text_errors: bool = True,
+        frame_limits: FrameLimits | None = None,
+        max_unsent_bytes: int = DEFAULT_MAX_UNSENT_BYTES,
+        send_timeout_s: float | None = DEFAULT_SEND_TIMEOUT_S,
     ) -> None:
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
@@ -272,7 +191,7 @@ class PolicyServer:
         self._max_batch = int(max_batch)
         self._max_wait_s = float(max_wait_ms) / 1000.0
         self._max_frame_bytes = max_frame_bytes
-        self._api_key = api_key
+        self._api_key = check_api_key(api_key)
         self._seed = seed
         self._text_errors = bool(text_errors)
         if batch_sizes is not None:
@@ -288,7 +207,9 @@ class PolicyServer:
             metadata = getattr(policy, "metadata", None) or {}
         self._metadata = dict(metadata)
         self._metadata_bytes = msgpack_numpy.packb(self._metadata)  # fail early when not serializable
-        self._spec = _normalize_spec(input_spec if input_spec is not None else getattr(policy, "input_spec", None))
+        self._spec = normalize_spec(input_spec if input_spec is not None else getattr(policy, "input_spec", None))
+        self._limits = frame_limits or limits_for_spec(self._spec, max_frame_bytes)
+        self._guard = ConnectionGuard(max_unsent_bytes, send_timeout_s)
 
         self._pending: dict[tuple, collections.deque[_Request]] = {}
         self._stats_lock = threading.Lock()
@@ -302,6 +223,7 @@ class PolicyServer:
         self._stop_event: asyncio.Event | None = None
         self._wake: asyncio.Event | None = None
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._decoder: concurrent.futures.ThreadPoolExecutor | None = None
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._startup_error: BaseException | None = None
@@ -328,10 +250,20 @@ class PolicyServer:
         host = "127.0.0.1" if self._host in ("0.0.0.0", "", None) else self._host
         return f"ws://{host}:{self.port}"
 
+    @property
+    def frame_limits(self) -> FrameLimits:
+        return self._limits
+
     def stats(self) -> dict:
-        """Counters: connections, requests, replies, errors, batches, and ``batch_sizes`` (size -> count)."""
+        """Counters: connections, requests, replies, errors, batches, ``batch_sizes`` (size -> count), and the
+        flow-control ones: ``unsent_bytes`` (now, all connections), ``peak_unsent_bytes`` (one connection, ever),
+        ``closed_slow`` (connections closed for not reading)."""
         with self._stats_lock:
-            return {**self._stats, "batch_sizes": dict(self._batch_hist)}
+            out = {**self._stats, "batch_sizes": dict(self._batch_hist)}
+        out["unsent_bytes"] = self._guard.total_unsent()
+        out["peak_unsent_bytes"] = self._guard.peak_unsent_bytes
+        out["closed_slow"] = self._guard.closed_slow
+        return out
 
     def _count(self, key: str, n: int = 1) -> None:
         with self._stats_lock:
@@ -392,7 +324,8 @@ class PolicyServer:
         self._wake = asyncio.Event()
         self._closing = False
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="uva-infer")
-        batch_task = None
+        self._decoder = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="uva-decode")
+        batch_task = watch_task = None
         try:
             try:
                 server = await ws_server.serve(
@@ -401,6 +334,7 @@ class PolicyServer:
                     self._requested_port,
                     compression=None,
                     max_size=self._max_frame_bytes,
+                    max_queue=MAX_QUEUED_FRAMES,
                     process_request=self._process_request,
                 )
             except BaseException as e:
@@ -409,6 +343,7 @@ class PolicyServer:
             async with server:
                 self._port = server.sockets[0].getsockname()[1]
                 batch_task = asyncio.create_task(self._batch_loop(), name="uva-batcher")
+                watch_task = asyncio.create_task(self._guard.watch(), name="uva-send-watchdog")
                 logger.info(
                     "policy server listening on %s:%d (max_batch=%d, max_wait_ms=%.1f)",
                     self._host,
@@ -428,8 +363,11 @@ class PolicyServer:
             self._closing = True
             if batch_task is not None and not batch_task.done():
                 batch_task.cancel()
+            if watch_task is not None:
+                watch_task.cancel()
             self._fail_pending("server is shutting down", "ServerShuttingDown")
             self._executor.shutdown(wait=True, cancel_futures=True)
+            self._decoder.shutdown(wait=True, cancel_futures=True)
             self._port = None
             self._ready.set()
 
@@ -438,9 +376,15 @@ class PolicyServer:
         path = request.path.split("?", 1)[0]
         if path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
-        if self._api_key is not None and not hmac.compare_digest(
-            request.headers.get("Authorization", "").encode(), f"Api-Key {self._api_key}".encode()
-        ):
+        if self._api_key is None:
+            return None
+        values = request.headers.get_all("Authorization")
+        if len(values) != 1:  # none, or several (which one would count?)
+            why = "missing" if not values else f"{len(values)} Authorization headers"
+            logger.info("refused connection from %s: %s", connection.remote_address, why)
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong Api-Key\n")
+        if not hmac.compare_digest(values[0].encode("utf-8", "replace"), f"Api-Key {self._api_key}".encode()):
+            logger.info("refused connection from %s: wrong Api-Key", connection.remote_address)
             return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong Api-Key\n")
         return None
 
@@ -450,8 +394,9 @@ class PolicyServer:
         peer = websocket.remote_address
         logger.info("connection from %s opened", peer)
         prev_total_ms: float | None = None
+        self._guard.add(websocket)
         try:
-            await websocket.send(self._metadata_bytes)
+            await self._guard.send(websocket, self._metadata_bytes)
             while True:
                 message = await websocket.recv()
                 t_recv = time.perf_counter()
@@ -459,23 +404,29 @@ class PolicyServer:
                 try:
                     if self._closing:
                         raise InvalidRequest("server is shutting down", "ServerShuttingDown")
-                    obs = decode_request(message, self._spec)
+                    # in a worker thread: even a bounded decode must not hold up the other connections
+                    obs = await self._loop.run_in_executor(
+                        self._decoder, decode_request, message, self._spec, self._limits
+                    )
                 except InvalidRequest as e:
                     self._count("errors")
-                    logger.info("refused request from %s: %s: %s", peer, e.error_type, e)
-                    await websocket.send(_error_reply(str(e), e.error_type, self._text_errors))
+                    logger.info("refused request from %s: %s: %s", peer, e.error_type, clip(e, MAX_ERROR_CHARS))
+                    await self._guard.send(websocket, _error_reply(str(e), e.error_type, self._text_errors))
                     continue
                 req = _Request(obs, _signature(obs), self._loop.create_future(), t_recv, prev_total_ms)
                 self._pending.setdefault(req.signature, collections.deque()).append(req)
                 self._wake.set()
                 reply = await req.future
-                await websocket.send(reply)
+                await self._guard.send(websocket, reply)
                 prev_total_ms = (time.perf_counter() - t_recv) * 1e3
         except websockets.ConnectionClosed as e:
             logger.info("connection from %s closed (%s)", peer, e)
+        except SlowClient:
+            pass  # logged by the guard
         except Exception:  # never let one connection's failure escape into websockets' logs as a crash
             logger.exception("connection from %s failed", peer)
         finally:
+            self._guard.discard(websocket)
             self._n_open -= 1
 
     # ------------------------------------------------------------------ batching side
@@ -528,12 +479,12 @@ class PolicyServer:
             replies = await self._loop.run_in_executor(self._executor, self._infer_group, group, seed, t_start)
         except Exception as e:
             if isinstance(e, ValueError):
-                logger.warning("infer_batch refused a batch of %d: %s", len(group), e)
+                logger.warning("infer_batch refused a batch of %d: %s", len(group), clip(e, MAX_ERROR_CHARS))
             else:
                 logger.error("infer_batch failed for a batch of %d:\n%s", len(group), traceback.format_exc())
             # policies raise ValueError for observations they refuse (e.g. a history length they do not take)
             kind = "InvalidObservation" if isinstance(e, ValueError) else "InferenceError"
-            msg = f"policy inference failed: {type(e).__name__}: {e}"
+            msg = f"policy inference failed: {type(e).__name__}: {clip(e, MAX_ERROR_CHARS)}"
             replies = [_error_reply(msg, kind, self._text_errors)] * len(group)
             self._count("errors", len(group))
         for req, reply in zip(group, replies, strict=True):
@@ -600,7 +551,7 @@ class PolicyServer:
                 k: np.zeros(tuple(d[0] if isinstance(d, tuple) else d for d in shape), dtype)
                 for k, (shape, dtype) in self._spec.items()
             }
-        obs1 = decode_request(msgpack_numpy.packb(dict(example)), self._spec)
+        obs1 = decode_request(msgpack_numpy.packb(dict(example)), self._spec, self._limits)
         sizes = list(batch_sizes or self._batch_sizes or [1])
         for b in sizes:
             t0 = time.perf_counter()
