@@ -19,7 +19,15 @@ from typing import Any
 import numpy as np
 
 from uva_jax.cli.common import ArgumentParser, cli_path, run
-from uva_jax.serving.server import DEFAULT_MAX_FRAME_BYTES, PolicyServer, power_of_two_sizes, spec_from_metadata
+from uva_jax.serving.server import (
+    DEFAULT_MAX_FRAME_BYTES,
+    DEFAULT_MAX_UNSENT_BYTES,
+    DEFAULT_SEND_TIMEOUT_S,
+    PolicyServer,
+    check_api_key,
+    power_of_two_sizes,
+    spec_from_metadata,
+)
 
 logger = logging.getLogger("uva_jax.serve")
 
@@ -50,9 +58,33 @@ def build_parser() -> argparse.ArgumentParser:
         help="send errors as msgpack {error, error_type} maps instead of text frames (openpi's client raises on text)",
     )
     p.add_argument("--text-errors", action="store_true", help=argparse.SUPPRESS)  # the default since 2026-12-18
-    p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key KEY' from clients")
+    p.add_argument(
+        "--api-key",
+        default=None,
+        type=_api_key,
+        help="require 'Authorization: Api-Key KEY' from clients (non-empty, no surrounding whitespace)",
+    )
+    p.add_argument(
+        "--max-unsent-mb",
+        type=float,
+        default=DEFAULT_MAX_UNSENT_BYTES / 2**20,
+        help="close a connection with more unread reply bytes buffered than this, in MiB (default 4)",
+    )
+    p.add_argument(
+        "--send-timeout-s",
+        type=float,
+        default=DEFAULT_SEND_TIMEOUT_S,
+        help="close a connection whose client does not read a reply within this (default 10; 0 = never)",
+    )
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     return p
+
+
+def _api_key(value: str) -> str:
+    try:
+        return check_api_key(value)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 class _InferAsBatch:
@@ -122,6 +154,8 @@ def _serve_cmd(args: argparse.Namespace) -> int:
         seed=args.seed,
         input_spec=spec,
         text_errors=not args.msgpack_errors,
+        max_unsent_bytes=max(1, int(args.max_unsent_mb * 2**20)),
+        send_timeout_s=args.send_timeout_s if args.send_timeout_s > 0 else None,
     )
     if args.warmup:
         server.warmup(example=_example_from_metadata(metadata, server.input_spec))

@@ -5,9 +5,11 @@ reads its replies blocks that wait -- and websockets' own keepalive ping, which 
 :class:`ConnectionGuard` adds the two missing bounds:
 
 * a reply not taken by the client within ``send_timeout_s`` closes (aborts) that connection;
-* a watchdog checks every connection's unsent bytes (the asyncio transport's write buffer) every ``check_every_s``
-  and aborts any above ``max_unsent_bytes`` plus the size of the reply being sent (e.g. a flood of pings whose
-  pongs are never read).
+* every write to a connection (replies, and the pongs websockets writes, without waiting, for each ping received)
+  is followed by a check of its unsent bytes (the asyncio transport's write buffer): a connection above
+  ``max_unsent_bytes`` plus the size of the reply being sent is aborted (e.g. a flood of pings whose pongs are
+  never read). Connections are made by :meth:`ConnectionGuard.connection_class`; a watchdog task re-checks them
+  every ``check_every_s``.
 
 Aborting drops the buffered bytes at once (a clean close would first wait for them to be sent).
 """
@@ -18,6 +20,8 @@ import asyncio
 import contextlib
 import logging
 from typing import Any
+
+import websockets.asyncio.server as ws_server
 
 __all__ = ["ConnectionGuard", "SlowClient"]
 
@@ -76,6 +80,23 @@ class ConnectionGuard:
         logger.warning("closing connection from %s: %s", getattr(ws, "remote_address", "?"), reason)
         transport.abort()
 
+    def check(self, ws: Any) -> None:
+        """Abort ``ws`` when its unsent bytes exceed the bound."""
+        n = self._note(ws)
+        if n > self.max_unsent_bytes + self._sending.get(ws, 0):
+            self.abort(ws, f"{n} bytes unsent (limit {self.max_unsent_bytes} + the reply in flight)")
+
+    def connection_class(self) -> type[ws_server.ServerConnection]:
+        """A ``ServerConnection`` subclass (``create_connection=`` of ``serve``) that checks after every write."""
+        guard = self
+
+        class GuardedConnection(ws_server.ServerConnection):
+            def send_data(self) -> None:
+                super().send_data()
+                guard.check(self)
+
+        return GuardedConnection
+
     async def send(self, ws: Any, data: bytes | str) -> None:
         """``ws.send(data)``, aborting the connection (and raising :class:`SlowClient`) when the client does not
         take it within ``send_timeout_s``."""
@@ -95,8 +116,6 @@ class ConnectionGuard:
         """Run until cancelled: abort connections over the unsent-bytes bound."""
         while True:
             await asyncio.sleep(self.check_every_s)
-            for ws, inflight in list(self._sending.items()):
-                n = self._note(ws)
-                if n > self.max_unsent_bytes + inflight:
-                    with contextlib.suppress(Exception):
-                        self.abort(ws, f"{n} bytes unsent (limit {self.max_unsent_bytes} + the reply in flight)")
+            for ws in list(self._sending):
+                with contextlib.suppress(Exception):
+                    self.check(ws)

@@ -335,6 +335,7 @@ class PolicyServer:
                     compression=None,
                     max_size=self._max_frame_bytes,
                     max_queue=MAX_QUEUED_FRAMES,
+                    create_connection=self._guard.connection_class(),
                     process_request=self._process_request,
                 )
             except BaseException as e:

@@ -87,6 +87,7 @@ def _keys_str(keys: Sequence[Any], limit: int = 8) -> str:
 
 def dtype_accepted(got: np.dtype, want: np.dtype) -> bool:
     """Whether an array of dtype ``got`` is accepted for a spec entry of dtype ``want`` (see the module doc)."""
+    got, want = np.dtype(got), np.dtype(want)
     if got == want:
         return True
     if got.kind == "b" or want.kind == "b":
