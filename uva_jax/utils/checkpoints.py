@@ -14,6 +14,13 @@ on commit, so an interrupted (async) save never appears as a step. A step that *
 cannot be read (truncated / deleted files) is skipped by :meth:`CheckpointManager.restore` with a
 warning when restoring the latest step.
 
+Checksums: once a step has committed, the primary host records the sha256 of each of its files in
+``<step>/uva_checksums.json`` (:mod:`uva_jax.utils.ckpt_checksums`; for an async save this happens at
+the next :meth:`~CheckpointManager.save`, :meth:`~CheckpointManager.wait` or :meth:`~CheckpointManager.close`).
+Restores verify it: a step whose bytes changed (even with every size kept) is skipped like an
+unreadable one, with a one-line warning naming the step and the file; a step without a manifest
+(saved before checksums) loads with a one-line warning.
+
 PRNG keys: typed key arrays (``jax.random.key``) are stored as their raw ``key_data`` (uint32) and
 re-wrapped on restore with the impl of the target leaf, so checkpoints do not depend on orbax's
 (version-dependent) support for key dtypes. Legacy raw uint32 keys are ordinary arrays.
@@ -29,6 +36,7 @@ import dataclasses
 import json
 import logging
 import os
+import re
 from collections.abc import Sequence
 from typing import Any
 
@@ -37,6 +45,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from etils import epath
 
+from uva_jax.utils.ckpt_checksums import verify_manifest, write_manifest
 from uva_jax.utils.paths import absolute
 
 log = logging.getLogger(__name__)
@@ -222,9 +231,22 @@ def _jsonable(meta: dict) -> dict:
         raise CheckpointError(f"checkpoint meta must be JSON-able: {e}") from e
 
 
-def _describe(e: BaseException, limit: int = 600) -> str:
-    s = f"{type(e).__name__}: {e}"
+# TensorStore / orbax error messages end in whole specs and source locations: "[tensorstore_spec='{...}']"
+_NOISE = re.compile(r"\s*\[(?:tensorstore_spec|source locations|tensorstore_status)=")
+
+
+def _describe(e: BaseException, limit: int = 240) -> str:
+    """One line: the error type and the first line of its message, TensorStore reprs removed, cut to ``limit``."""
+    msg = _NOISE.split(str(e), maxsplit=1)[0].strip()
+    msg = " ".join(msg.splitlines()[0].split()) if msg else ""
+    s = f"{type(e).__name__}: {msg}" if msg else type(e).__name__
     return s if len(s) <= limit else s[:limit] + " ..."
+
+
+def _verify(step_dir: epath.Path, item: str | None = None) -> None:
+    """Raise ChecksumMismatch if ``step_dir`` (or its ``item``) differs from its manifest; warn if it has none."""
+    if not verify_manifest(step_dir, item):
+        log.warning("checkpoint %s has no checksum manifest (saved before checksums); loading it unverified", step_dir)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -289,6 +311,7 @@ def _first_good(path: str | os.PathLike, item: str, read: Any) -> Any:
         raise CheckpointError(f"checkpoint path {path} does not exist")
     if _is_step_dir(path):
         try:
+            _verify(path, item)
             return read(path / item)
         except CheckpointMismatchError:
             raise
@@ -300,13 +323,19 @@ def _first_good(path: str | os.PathLike, item: str, read: Any) -> Any:
     tried = []
     for step in steps:
         try:
+            _verify(path / str(step), item)
             return read(path / str(step) / item)
         except CheckpointMismatchError:
             raise
         except Exception as e:
-            log.warning("skipping checkpoint %s: could not read item '%s': %s", path / str(step), item, _describe(e))
-            tried.append(f"{path / str(step)}: {_describe(e, 300)}")
-    raise CheckpointError(f"no step in {path} has a readable '{item}' item; tried:\n  " + "\n  ".join(tried))
+            log.warning("skipping checkpoint %s: item '%s' unusable: %s", path / str(step), item, _describe(e))
+            tried.append(f"{path / str(step)}: {_describe(e, 160)}")
+    raise CheckpointError(f"no step in {path} has a usable '{item}' item (tried {_tried(tried)})")
+
+
+def _tried(tried: list[str], limit: int = 4) -> str:
+    more = f"; +{len(tried) - limit} older" if len(tried) > limit else ""
+    return "; ".join(tried[:limit]) + more
 
 
 def restore_params(path: str | os.PathLike, target: Any | None = None, *, item: str = "params") -> Any:
@@ -376,6 +405,7 @@ class CheckpointManager:
         self.keep_every = keep_every
         self.async_save = async_save
         self._bad_steps: set[int] = set()  # steps found unreadable by restore(); save() may overwrite them
+        self._unsealed: list[int] = []  # steps saved here whose checksum manifest is not written yet
         opts: dict[str, Any] = {"create": True, "enable_async_checkpointing": async_save}
         if HAS_PRESERVATION_POLICY:
             policies = [_CM.LatestN(keep_last)]
@@ -426,6 +456,7 @@ class CheckpointManager:
         if not (force or self.should_save(step)):
             return False
         self._mngr.wait_until_finished()
+        self._seal()
         if step in self._mngr.all_steps():
             if step not in self._bad_steps:
                 log.warning("checkpoint step %d already exists in %s; not overwriting", step, self.directory)
@@ -448,7 +479,21 @@ class CheckpointManager:
         started = self._mngr.save(step, args=ocp.args.Composite(**items), force=True)
         if started:
             log.info("checkpoint step %d -> %s%s", step, self.step_dir(step), " (async)" if self.async_save else "")
+            self._unsealed.append(step)
+            if not self.async_save:
+                self._mngr.wait_until_finished()
+                self._seal()
         return bool(started)
+
+    def _seal(self) -> None:
+        """Write the checksum manifest of every committed step saved here (call after the save finished)."""
+        steps, self._unsealed = self._unsealed, []
+        if jax.process_index() != 0:
+            return
+        committed = set(self._mngr.all_steps())
+        for step in steps:
+            if step in committed and self.step_dir(step).is_dir():  # not already removed by the keep policy
+                write_manifest(self.step_dir(step))
 
     # -- restore ---------------------------------------------------------------------------
 
@@ -480,7 +525,7 @@ class CheckpointManager:
             except CheckpointMismatchError:
                 raise
             except Exception as e:
-                raise CheckpointError(f"could not restore checkpoint {self.step_dir(step)}: {_describe(e)}") from e
+                raise CheckpointError(f"could not restore checkpoint {self.step_dir(step)}: {_describe(e)}") from None
         if not steps:
             raise CheckpointError(f"no checkpoints in {self.directory}")
         tried = []
@@ -492,15 +537,17 @@ class CheckpointManager:
             except Exception as e:
                 self._bad_steps.add(s)
                 log.warning(
-                    "could not restore checkpoint %s, falling back to the previous step: %s",
+                    "checkpoint step %d (%s) is unusable, falling back to the previous step: %s",
+                    s,
                     self.step_dir(s),
                     _describe(e),
                 )
-                tried.append(f"{self.step_dir(s)}: {_describe(e, 300)}")
-        raise CheckpointError(f"no checkpoint in {self.directory} could be restored; tried:\n  " + "\n  ".join(tried))
+                tried.append(f"{self.step_dir(s)}: {_describe(e, 160)}")
+        raise CheckpointError(f"no checkpoint in {self.directory} could be restored (tried {_tried(tried)})")
 
     def _restore_step(self, step: int, state: Any, params: Any | None, data_iter: Any | None) -> Restored:
         d = self.step_dir(step)
+        _verify(d)
         needed = [STATE] + ([PARAMS] if params is not None else [])
         for name in needed:
             if not (d / name).is_dir():
@@ -541,13 +588,15 @@ class CheckpointManager:
     # -- lifecycle -------------------------------------------------------------------------
 
     def wait(self) -> None:
-        """Block until the in-flight async save (if any) is committed; re-raises its error."""
+        """Block until the in-flight async save (if any) is committed (and checksummed); re-raises its error."""
         self._mngr.wait_until_finished()
+        self._seal()
 
     def close(self) -> None:
         """Wait for pending saves, then release orbax's resources."""
         try:
             self._mngr.wait_until_finished()
+            self._seal()
         finally:
             self._mngr.close()
 
