@@ -9,7 +9,9 @@ reads its replies blocks that wait -- and websockets' own keepalive ping, which 
   is followed by a check of its unsent bytes (the asyncio transport's write buffer): a connection above
   ``max_unsent_bytes`` plus the size of the reply being sent is aborted (e.g. a flood of pings whose pongs are
   never read). Connections are made by :meth:`ConnectionGuard.connection_class`; a watchdog task re-checks them
-  every ``check_every_s``.
+  every ``check_every_s``;
+* a connection sending more than ``max_pings_per_s`` pings in a second is aborted (each costs the event loop a
+  Python-level frame parse and a pong, so a flood of them would slow every other client).
 
 Aborting drops the buffered bytes at once (a clean close would first wait for them to be sent).
 """
@@ -19,9 +21,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import time
 from typing import Any
 
 import websockets.asyncio.server as ws_server
+from websockets.frames import Opcode
 
 __all__ = ["ConnectionGuard", "SlowClient"]
 
@@ -46,7 +50,13 @@ def unsent_bytes(ws: Any) -> int:
 class ConnectionGuard:
     """Sends with a timeout and watches every registered connection's unsent bytes (one per server)."""
 
-    def __init__(self, max_unsent_bytes: int, send_timeout_s: float | None, check_every_s: float = 0.05) -> None:
+    def __init__(
+        self,
+        max_unsent_bytes: int,
+        send_timeout_s: float | None,
+        check_every_s: float = 0.05,
+        max_pings_per_s: int = 50,
+    ) -> None:
         if max_unsent_bytes < 1:
             raise ValueError(f"max_unsent_bytes must be >= 1, got {max_unsent_bytes}")
         if send_timeout_s is not None and send_timeout_s <= 0:
@@ -57,12 +67,25 @@ class ConnectionGuard:
         self.peak_unsent_bytes = 0  # the most one connection had buffered, seen by the watchdog or after a send
         self.closed_slow = 0  # connections aborted for not reading
         self._sending: dict[Any, int] = {}  # connection -> size of the reply being sent (0 when idle)
+        self.max_pings_per_s = int(max_pings_per_s)
+        self._pings: dict[Any, tuple[float, int]] = {}  # connection -> (window start, pings in it)
+
+    def ping(self, ws: Any) -> None:
+        """Count a received ping; abort ``ws`` past ``max_pings_per_s``."""
+        now = time.monotonic()
+        start, n = self._pings.get(ws, (now, 0))
+        if now - start > 1.0:
+            start, n = now, 0
+        self._pings[ws] = (start, n + 1)
+        if n + 1 > self.max_pings_per_s:
+            self.abort(ws, f"more than {self.max_pings_per_s} pings in a second")
 
     def add(self, ws: Any) -> None:
         self._sending[ws] = 0
 
     def discard(self, ws: Any) -> None:
         self._sending.pop(ws, None)
+        self._pings.pop(ws, None)
 
     def total_unsent(self) -> int:
         return sum(unsent_bytes(ws) for ws in list(self._sending))
@@ -94,6 +117,13 @@ class ConnectionGuard:
             def send_data(self) -> None:
                 super().send_data()
                 guard.check(self)
+
+            def process_event(self, event: Any) -> None:
+                if getattr(event, "opcode", None) is Opcode.PING:
+                    guard.ping(self)
+                    if self.transport.is_closing():
+                        return
+                super().process_event(event)
 
         return GuardedConnection
 
