@@ -92,6 +92,17 @@ def parse_variants(specs: list[str], default_config: str = "") -> dict[str, tupl
     return out
 
 
+def check_tasks(variants: dict[str, tuple[str, list[str]]], task: str) -> None:
+    """Refuse, before any GPU time is spent, a variant whose config trains another task than the
+    data (``--task``) that the lease generates and evaluates on."""
+    from uva_jax.configs_io import load_config
+
+    for name, (cfg, ov) in variants.items():
+        got = load_config(cfg, [o.removeprefix("--config.") for o in ov]).get("task", "pusht")
+        if got != task:
+            raise SystemExit(f"lease_pusht: variant {name!r} ({cfg}) trains task {got!r} but --task is {task!r}")
+
+
 def uses_vae(config: str) -> bool:
     """Whether a variant's model reads the frozen VAE (UVA) or the frames themselves (DP-C)."""
     return "dp_pusht" not in config
@@ -104,6 +115,7 @@ def pipeline(a: argparse.Namespace) -> int:
     data, run = ROOT / "data", ROOT / "run"
     run.mkdir(parents=True, exist_ok=True)
     variants = parse_variants(a.variant, a.uva_config)
+    check_tasks(variants, a.task)
     _progress("start", budget_s=a.budget_s, variants={k: [c, *o] for k, (c, o) in variants.items()},
               argv=sys.argv[2:])  # fmt: skip
     try:
@@ -114,7 +126,7 @@ def pipeline(a: argparse.Namespace) -> int:
 
     if not (data / "metadata.json").exists():
         ts = time.time()
-        rc = _run([py, "-m", "data_pipelines.generate", "--task", "pusht", "--episodes", str(a.episodes), "--batch",
+        rc = _run([py, "-m", "data_pipelines.generate", "--task", a.task, "--episodes", str(a.episodes), "--batch",
                    str(a.gen_batch), "--seed", "0", "--top-k", str(a.top_k), "--out", str(data), "--overwrite"],
                   ROOT / "data.log")  # fmt: skip
         _progress("data", rc=rc, seconds=round(time.time() - ts, 1))
@@ -178,7 +190,8 @@ def pipeline(a: argparse.Namespace) -> int:
         if not ck.is_dir() or left() < a.pack_reserve_s + 30:
             continue
         out = ROOT / f"eval_{name}"
-        cmd = [py, "-m", "uva_jax.cli.eval", "policy", "--checkpoint", str(ck), "--episodes", str(a.eval_episodes),
+        cmd = [py, "-m", "uva_jax.cli.eval", "policy", "--checkpoint", str(ck), "--task", a.task,
+               "--episodes", str(a.eval_episodes),
                "--videos", "1", "--no-progress", "--out", str(out)]  # fmt: skip
         log = open(ROOT / f"eval_{name}.log", "a")
         log.write(f"$ {' '.join(cmd)}\n")
@@ -364,6 +377,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("command", choices=["start", "pipeline", "wait", "report"])
     p.add_argument("--budget-s", type=float, default=1380, help="whole pipeline, from its start")
+    task_help = (
+        "pusht_m: random goals (data and evaluation); every variant's config must train it, e.g. "
+        "--uva-config configs/uva_pusht.py:pusht_m; config=configs/dp_pusht.py:small,task=pusht_m"
+    )
+    p.add_argument("--task", choices=["pusht", "pusht_m"], default="pusht", help=task_help)
     p.add_argument("--episodes", type=int, default=2000)
     p.add_argument("--gen-batch", type=int, default=1000)
     p.add_argument("--top-k", type=int, default=1, help="expert contact choice (1 = unimodal demos, learn sooner)")

@@ -60,3 +60,12 @@ def test_run_info(tmp_path, monkeypatch):
     u = info["variants"]["uva"]
     assert (u["config"], u["batch_size"], u["steps"], u["train_s"]) == ("configs/uva_pusht.py:small", 32, 6000, 980.0)
     assert u["final_eval"]["mean_score"] == 0.15
+
+
+def test_every_variant_must_train_the_lease_task():
+    lp = _mod()
+    ok = lp.parse_variants(["uva=", "dpc=config=configs/dp_pusht.py:tiny,task=pusht_m"], "configs/uva_pusht.py:pusht_m")
+    lp.check_tasks(ok, "pusht_m")
+    bad = lp.parse_variants(["uva=", "dpc=config=configs/dp_pusht.py:tiny"], "configs/uva_pusht.py:pusht_m")
+    with pytest.raises(SystemExit, match="variant 'dpc'.*trains task 'pusht' but --task is 'pusht_m'"):
+        lp.check_tasks(bad, "pusht_m")
