@@ -137,7 +137,8 @@ def policy_tables(policy: list[tuple[Path, dict[str, Any]]]) -> list[str]:
         "### Policy learning in simulation (mean score; paper Table 1)",
         "",
         "Ours: mean of the per-episode max coverage score in MJX over the evaluated seeds, 95 % interval "
-        "(normal approximation), n = episodes, of the checkpoint evaluated (the final one unless stated). "
+        "(percentile bootstrap over the episodes), n = episodes, of the checkpoint evaluated (the final one "
+        "unless stated). "
         "Paper numbers in parentheses: the best checkpoint of rollouts on the 50 test seeds (the UVA and "
         "Diffusion Policy protocol; `uva-eval policy --all-checkpoints` reports both).",
         "",
@@ -169,19 +170,26 @@ def policy_tables(policy: list[tuple[Path, dict[str, Any]]]) -> list[str]:
             md.append(f"| {m} | " + " | ".join(cells) + " |")
         md.append("")
 
-    hist = sorted({k[4] for k in idx if k[1] == "pusht_m" and k[4] is not None})
-    if len(hist) > 1:
+    # the sweep: methods evaluated on PushT-M at more than one history length
+    by_method: dict[str, set] = {}
+    for k in idx:
+        if k[1] == "pusht_m" and k[2] == "mjx" and k[3] == "none" and k[4] is not None:
+            by_method.setdefault(k[0], set()).add(k[4])
+    swept = [m for m in methods if len(by_method.get(m, ())) > 1]
+    hist = sorted(set().union(*(by_method[m] for m in swept))) if swept else []
+    if hist:
         md += [
             "### Robustness to history length on PushT-M (mean score; paper Fig. 7, no numbers given)",
             "",
             "| method | " + " | ".join(f"h={h}" for h in hist) + " |",
             "| --- |" + " --- |" * len(hist),
         ]
-        for m in methods:
+        for m in swept:
             cells = [_fmt((_pick(idx, m, "pusht_m", n_history=h) or {}).get("mean_score")) for h in hist]
             md.append(f"| {m} | " + " | ".join(cells) + " |")
         md.append("")
 
+    md += paired_table(policy)
     pairs = [
         (m, t) for m in methods for t in ("pusht", "pusht_m") if _pick(idx, m, t, "mjx") and _pick(idx, m, t, "gym")
     ]
@@ -279,21 +287,130 @@ def video_table(vid: list[tuple[Path, dict[str, Any]]]) -> list[str]:
     return md
 
 
+def _lease_rows(folder: Path, info: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per variant of a lease (launch/lease_pusht.py's run_info.json): its task and final
+    evaluation (``eval_NAME/summary.json``), samples seen and GPU-minutes. The variants of a lease
+    share one GPU, so each is charged the whole wall time of the stages it used (data; the VAE and
+    the latent cache unless it reads frames itself) plus its own training and final evaluation."""
+    stages = {k: float(v or 0) for k, v in info.get("stages", {}).items()}
+    rows = []
+    for name, v in info.get("variants", {}).items():
+        ev = _load(folder / f"eval_{name}" / "summary.json") if (folder / f"eval_{name}").is_dir() else None
+        fe = v.get("final_eval") or {}
+        used = stages.get("data", 0.0)
+        if "dp_pusht" not in v.get("config", ""):  # UVA reads the VAE (and its latent cache)
+            used += stages.get("vae", 0.0) + stages.get("latents", 0.0)
+        minutes = None
+        if v.get("train_s"):
+            minutes = (used + float(v["train_s"]) + float(fe.get("seconds") or 0)) / 60
+        bs, steps = v.get("batch_size"), v.get("steps")
+        rows.append({
+            "lease": folder.name, "variant": name, "task": (ev or {}).get("task", "?"),
+            "method": (ev or {}).get("method", "?"),
+            "config": " ".join([v.get("config", "?"), *v.get("overrides", [])]),
+            "steps": steps, "batch_size": bs, "samples": steps * bs if steps and bs else None,
+            "gpu_minutes": minutes, "card": info.get("card", "?"), "date": info.get("date", "?"), "eval": ev,
+        })  # fmt: skip
+    return rows
+
+
+def _per_seed(policy: list[tuple[Path, dict[str, Any]]], method: str, task: str) -> dict[int, float] | None:
+    """Per-seed max reward of the MJX, undisturbed evaluation of ``method`` on ``task`` (the one with
+    the most episodes), from the ``per_seed.json`` beside its summary."""
+    cands = [(p, d) for p, d in policy if d.get("method", "UVA") == method and d["task"] == task
+             and d["backend"] == "mjx" and d.get("disturbance", "none") == "none"
+             and (p.parent / "per_seed.json").exists()]  # fmt: skip
+    if not cands:
+        return None
+    p, _ = max(cands, key=lambda pd: pd[1]["n_episodes"])
+    rows = json.loads((p.parent / "per_seed.json").read_text())
+    return {int(r["seed"]): float(r["max_reward"]) for r in rows}
+
+
+def paired_difference(a: Sequence[float], b: Sequence[float], n_boot: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """Mean of ``a - b`` over paired episodes (same seeds), its percentile-bootstrap 95 % interval
+    (seeded) and on how many seeds ``a`` scored higher / lower."""
+    import numpy as np
+
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, len(d), (n_boot, len(d)))].mean(axis=1) if len(d) > 1 else np.array([-1.0, 1.0])
+    lo, hi = np.quantile(means, [0.025, 0.975])
+    return {"mean": float(d.mean()), "ci95": [float(lo), float(hi)], "n": len(d),
+            "higher": int((d > 1e-6).sum()), "lower": int((d < -1e-6).sum())}  # fmt: skip
+
+
+PAIRS = [("UVA", "DP-C"), ("UVA", "UVA-action"), ("DP-C", "UVA-action")]
+
+
+def paired_table(policy: list[tuple[Path, dict[str, Any]]]) -> list[str]:
+    """Differences on the same seeds: every method against holding still, and UVA against the
+    baselines. Paired, so a difference is measured more tightly than the two intervals suggest."""
+    rows = []
+    for task in ("pusht", "pusht_m"):
+        found = {m: s for m in _methods(d for _, d in policy) if (s := _per_seed(policy, m, task))}
+        pairs = [(m, "hold still") for m in found if m != "hold still"] + PAIRS
+        for a, b in pairs:
+            if a in found and b in found:
+                seeds = sorted(set(found[a]) & set(found[b]))
+                r = paired_difference([found[a][k] for k in seeds], [found[b][k] for k in seeds])
+                rows.append(
+                    f"| {task} | {a} − {b} | {r['mean']:+.3f} [{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}] | "
+                    f"{r['n']} | {r['higher']} / {r['lower']} |"
+                )
+    if not rows:
+        return []
+    return [
+        "### Paired differences on the same seeds (MJX)",
+        "",
+        "Mean per-seed score difference with its 95 % percentile-bootstrap interval over the seeds both "
+        "evaluated; an interval that excludes 0 is a difference this many seeds can tell.",
+        "",
+        "| task | difference | mean [95 %] | seeds | seeds higher / lower |",
+        "| --- | --- | --- | --- | --- |",
+        *rows,
+        "",
+    ]
+
+
 def runs_table(runs: list[tuple[Path, dict[str, Any]]]) -> list[str]:
     if not runs:
         return []
-    md = [
-        "### Training runs",
-        "",
-        "| run | config | steps | card | GPU-minutes | final loss |",
-        "| --- | --- | --- | --- | --- | --- |",
-    ]
-    for p, d in runs:
-        md.append(
-            f"| {p.parent.name} | `{d.get('config', '?')}` | {d.get('steps', '?')} | {d.get('device', '?')} | "
-            f"{_fmt(d.get('device_minutes'), 1)} | {_fmt(d.get('final_loss'), 4)} |"
-        )
-    md.append("")
+    leases = [(p.parent, d) for p, d in runs if "variants" in d]
+    trains = [(p, d) for p, d in runs if "variants" not in d]
+    md = ["### Training runs", ""]
+    if leases:
+        md += [
+            "Every GPU lease behind the tables (`launch/lease_pusht.py`), one row per model; the final EMA "
+            "params evaluated on the 50 DP test seeds in MJX. The models of one lease trained at the same "
+            "time on its one GPU; each is charged the whole wall time of the stages it used.",
+            "",
+            "| lease | model | task | config | steps x batch | samples seen | GPU-minutes | card | date | "
+            "final score [95 %] |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        commands = []
+        for folder, d in sorted(leases, key=lambda x: (x[1].get("date", ""), str(x[0]))):
+            for r in _lease_rows(folder, d):
+                sxb = f"{r['steps']:,} x {r['batch_size']}" if r["samples"] else "?"
+                samples = f"{r['samples'] / 1000:,.0f} k" if r["samples"] else "?"
+                md.append(
+                    f"| {r['lease']} | {r['method']} | {r['task']} | `{r['config']}` | {sxb} | {samples} | "
+                    f"{_fmt(r['gpu_minutes'], 1)} | {r['card']} | {r['date']} | {_cell(r['eval'])} |"
+                )
+            commands.append(f"- {folder.name}: `{d.get('command', '?')}`")
+        md += ["", "Commands:", "", *commands, ""]
+    if trains:
+        md += [
+            "| run | config | steps | card | GPU-minutes | final loss |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for p, d in trains:
+            md.append(
+                f"| {p.parent.name} | `{d.get('config', '?')}` | {d.get('steps', '?')} | {d.get('device', '?')} | "
+                f"{_fmt(d.get('device_minutes'), 1)} | {_fmt(d.get('final_loss'), 4)} |"
+            )
+        md.append("")
     return md
 
 
@@ -342,6 +459,9 @@ HEADLINES = {
 }
 
 
+TASK_KEY = {"pusht": "pusht", "pusht_m": "pushtm"}
+
+
 def _leases(results: Path) -> list[tuple[Path, dict[str, Any]]]:
     """Every committed lease result (a folder with ``run_info.json``, as launch/lease_pusht.py returns
     it), oldest date first."""
@@ -364,11 +484,10 @@ def headline_summary(results: Path) -> dict[str, dict[str, Any]]:
             name = HEADLINES.get((d.get("method", "UVA"), d.get("task"), d.get("backend")))
             if name:
                 out[name] = {"value": round(float(d["mean_score"]), 4), **base}
-        uva = info["variants"].get("uva")
-        if uva and uva.get("train_s"):
-            stages = sum(float(v or 0) for v in info.get("stages", {}).values())
-            ev = float((uva.get("final_eval") or {}).get("seconds") or 0)
-            out["pusht_uva_gpu_minutes"] = {"value": round((stages + float(uva["train_s"]) + ev) / 60, 1), **base}
+        for r in _lease_rows(folder, info):  # the GPU-minutes of the lease's UVA run, per task
+            if r["variant"] == "uva" and r["gpu_minutes"] is not None:
+                name = f"{TASK_KEY.get(r['task'], 'pusht')}_uva_gpu_minutes"
+                out[name] = {"value": round(r["gpu_minutes"], 1), **base}
     return out
 
 
@@ -384,13 +503,18 @@ def curves(results: Path) -> dict[str, list[tuple[int, float]]]:
             fe = v.get("final_eval") or {}
             if fe.get("mean_score") is not None and v.get("steps"):
                 pts.append((int(v["steps"]) * bs, float(fe["mean_score"])))
+            ev = _load(folder / f"eval_{name}" / "summary.json") if (folder / f"eval_{name}").is_dir() else None
+            task = {"pusht": "PushT", "pusht_m": "PushT-M"}.get((ev or {}).get("task"), "?")
             if pts and bs:
-                out[f"{name} ({info.get('card', '?')}, {info.get('date', '?')})"] = pts
+                out[f"{name}, {task} ({info.get('card', '?')}, {info.get('date', '?')})"] = pts
     return out
 
 
-def plot_curves(series: dict[str, list[tuple[int, float]]], out: Path, hold_still: float | None = None) -> None:
-    """Mean score (0..1) against samples seen, one line per run, drawn with PIL (no matplotlib)."""
+def plot_curves(
+    series: dict[str, list[tuple[int, float]]], out: Path, hold_still: dict[str, float] | float | None = None
+) -> None:
+    """Mean score (0..1) against samples seen, one line per run, drawn with PIL (no matplotlib);
+    ``hold_still`` ({label: score}) draws each trivial baseline as a grey line."""
     from PIL import Image, ImageDraw
 
     w, h, pad = 760, 420, 56
@@ -409,10 +533,12 @@ def plot_curves(series: dict[str, list[tuple[int, float]]], out: Path, hold_stil
         x = xmax * i / 4
         d.text((xy(x, 0)[0] - 12, h - pad + 6), f"{x / 1000:.0f}k", fill="black")
     d.text((w // 2 - 50, h - pad + 24), "samples seen", fill="black")
-    d.text((pad, pad - 22), "mean score, 50 DP test seeds (MJX PushT)", fill="black")
-    if hold_still is not None:
-        d.line([xy(0, hold_still), xy(xmax, hold_still)], fill="#999999", width=1)
-        d.text((w - pad - 120, xy(0, hold_still)[1] - 14), f"hold still {hold_still:.2f}", fill="#777777")
+    d.text((pad, pad - 22), "mean score, 50 DP test seeds (MJX)", fill="black")
+    holds = {"": hold_still} if isinstance(hold_still, int | float) else dict(hold_still or {})
+    for j, (label, y) in enumerate(sorted(holds.items(), key=lambda kv: kv[1])):
+        d.line([xy(0, y), xy(xmax, y)], fill="#999999", width=1)
+        text = f"hold still {label} {y:.2f}".replace("  ", " ")
+        d.text((w - pad - 150, xy(0, y)[1] - 14 - 12 * j), text, fill="#777777")
     colors = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]
     for i, (name, pts) in enumerate(series.items()):
         c = colors[i % len(colors)]
@@ -434,14 +560,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--summary", default=None, help="write the headline figures of --results here (JSON)")
     p.add_argument("--results", default="docs/results", help="the committed raw JSON of the GPU runs")
     p.add_argument("--curves", default=None, help="draw score vs samples seen of every lease run (PNG)")
-    p.add_argument("--hold-still", type=float, default=None, help="the hold-still score, drawn as a line")
+    p.add_argument("--hold-still", action="append", default=[], metavar="[LABEL=]SCORE",
+                   help="a hold-still score drawn as a line on --curves (repeatable, e.g. PushT=0.076)")  # fmt: skip
     a = p.parse_args(argv)
     if a.summary:
         summ = headline_summary(Path(a.results))
         Path(a.summary).write_text(json.dumps(summ, indent=1, sort_keys=True) + "\n")
         print(f"wrote {a.summary}: {len(summ)} headline figure(s)")
     if a.curves:
-        plot_curves(curves(Path(a.results)), Path(a.curves), a.hold_still)
+        holds = {k: float(v) for k, _, v in (h.rpartition("=") for h in a.hold_still)}
+        plot_curves(curves(Path(a.results)), Path(a.curves), holds)
         print(f"wrote {a.curves}")
     section = render(collect(a.runs), a.runs)
     if a.write:

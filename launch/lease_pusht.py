@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -301,7 +302,7 @@ def run_info() -> dict:
     info: dict = {
         "card": card,
         "date": time.strftime("%Y-%m-%d", time.gmtime(start.get("t", time.time()))),
-        "command": "python launch/lease_pusht.py start " + " ".join(start.get("argv", [])),
+        "command": "python launch/lease_pusht.py start " + shlex.join(start.get("argv", [])),  # shell-safe
         "stages": {r["stage"]: r.get("seconds") for r in prog if r.get("stage") in ("data", "vae", "latents")},
         "variants": {},
     }

@@ -116,3 +116,30 @@ def test_eval_policy_all_checkpoints(tmp_path, monkeypatch):
         assert main(["policy", "--checkpoint", str(step_dir), "--out", str(one), *base]) == 0
         alone = json.loads((one / "summary.json").read_text())
         np.testing.assert_allclose(alone["mean_score"], r["mean_score"], rtol=1e-6)
+
+
+def test_eval_policy_hold_still_baseline(tmp_path):
+    """``--hold-still`` scores the trivial baseline without a checkpoint, on the same seeds and goals:
+    the agent stays put, so each episode scores its initial coverage of the (random, PushT-M) goal."""
+    import pytest
+
+    from uva_jax.cli.eval import main
+    from uva_jax.envs import samplers
+    from uva_jax.envs.pusht import make_pusht
+
+    out = tmp_path / "hold"
+    argv = ["policy", "--hold-still", "--task", "pusht_m", "--episodes", "3", "--max-steps", "8", "--videos", "0"]
+    assert main([*argv, "--out", str(out), "--no-progress"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["method"] == "hold still" and s["checkpoint"] is None and s["task"] == "pusht_m"
+    seeds = list(range(100000, 100003))
+    env = make_pusht("pusht_m")
+    init, goals = samplers.states_for_seeds(seeds), samplers.goals_for_episodes(100000, 3)
+    cov = [float(env.reset_to_state(x, g).info["coverage"]) for x, g in zip(init, goals, strict=True)]
+    per = json.loads((out / "per_seed.json").read_text())
+    assert [r["seed"] for r in per] == seeds
+    np.testing.assert_allclose([r["max_reward"] for r in per], np.clip(np.array(cov) / 0.95, 0, 1), atol=0.01)
+    with pytest.raises(SystemExit, match="--hold-still takes no --checkpoint"):
+        main([*argv, "--checkpoint", str(tmp_path), "--out", str(out)])
+    with pytest.raises(SystemExit, match="--checkpoint DIR is required"):
+        main(["policy", "--out", str(out)])

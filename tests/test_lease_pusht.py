@@ -44,7 +44,7 @@ def test_run_info(tmp_path, monkeypatch):
     monkeypatch.setattr(lp, "ROOT", tmp_path)
     prog = [
         {"t": 1797887615.4, "stage": "start", "variants": {"uva": ["configs/uva_pusht.py:small"]},
-         "argv": ["--episodes", "2000"]},
+         "argv": ["--episodes", "2000", "--variant", "uva_action=config=configs/uva_pusht.py:small;task=pusht_m"]},
         {"t": 1797887718.7, "stage": "data", "rc": 0, "seconds": 103.3},
         {"t": 1797887900.0, "stage": "uva", "variant": "uva", "rc": 0, "seconds": 980.0, "step": 6000},
         {"t": 1797889035.6, "stage": "eval", "variant": "uva", "rc": 0, "seconds": 90.0, "mean_score": 0.15},
@@ -55,7 +55,11 @@ def test_run_info(tmp_path, monkeypatch):
     (tmp_path / "run" / "uva_uva" / "config.json").write_text(json.dumps({"train": {"batch_size": 32}}))
     info = lp.run_info()
     assert info["card"] == "NVIDIA H200" and info["date"] == "2026-12-21"
-    assert info["command"] == "python launch/lease_pusht.py start --episodes 2000"
+    # shell-safe: the ';' of a variant with two overrides is quoted, so the command can be pasted
+    assert info["command"] == (
+        "python launch/lease_pusht.py start --episodes 2000 "
+        "--variant 'uva_action=config=configs/uva_pusht.py:small;task=pusht_m'"
+    )
     assert info["stages"] == {"data": 103.3}
     u = info["variants"]["uva"]
     assert (u["config"], u["batch_size"], u["steps"], u["train_s"]) == ("configs/uva_pusht.py:small", 32, 6000, 980.0)

@@ -90,14 +90,15 @@ def test_tables_from_run_dirs(tmp_path):
     assert text.count(mr.BEGIN) == 1 and text.startswith("# Results\n\nhand-written text")
 
 
-def _lease(folder: Path, date: str, scores: dict[str, float]) -> None:
+def _lease(folder: Path, date: str, scores: dict[str, float], task: str = "pusht") -> None:
     """A lease result as launch/lease_pusht.py returns it: run_info, metrics bundle, final evals."""
     methods = {"uva": "UVA", "dpc": "DP-C", "uva_action": "UVA-action"}
     variants = {}
     bundle = {}
     for name, score in scores.items():
-        _summary(folder / f"eval_{name}", mean_score=score, method=methods[name])
-        variants[name] = {"config": "c", "batch_size": 32, "steps": 4000, "train_s": 600.0,
+        _summary(folder / f"eval_{name}", mean_score=score, method=methods[name], task=task)
+        config = "configs/dp_pusht.py:small" if name == "dpc" else "configs/uva_pusht.py:small"
+        variants[name] = {"config": config, "batch_size": 32, "steps": 4000, "train_s": 600.0,
                           "final_eval": {"mean_score": score, "seconds": 60.0}}  # fmt: skip
         bundle[f"uva_{name}"] = [{"step": 2000, "split": "eval", "mean_score": score / 2},
                                  {"step": 2000, "split": "train", "loss": 1.0}]  # fmt: skip
@@ -121,12 +122,56 @@ def test_headline_summary_and_curves(tmp_path):
     assert s["pusht_uva_gpu_minutes"]["value"] == round((60 + 120 + 30 + 600 + 60) / 60, 1)
     assert all(set(v) == {"value", "card", "date", "command"} for v in s.values())
     c = mr.curves(res)
-    assert c["uva (NVIDIA H200, 2026-12-21)"] == [(64000, 0.15), (128000, 0.3)]  # step x batch size
+    assert c["uva, PushT (NVIDIA H200, 2026-12-21)"] == [(64000, 0.15), (128000, 0.3)]  # step x batch size
     out = tmp_path / "curves.png"
-    mr.plot_curves(c, out, hold_still=0.1)
+    mr.plot_curves(c, out, hold_still={"PushT": 0.1, "PushT-M": 0.05})
     from PIL import Image
 
     assert Image.open(out).size == (760, 420)
     # the CLI writes both, and the policy table reads the same folder
     assert mr.main(["--runs", str(res), "--summary", str(tmp_path / "s.json"), "--results", str(res)]) == 0
     assert json.loads((tmp_path / "s.json").read_text()) == s
+
+
+def test_pusht_m_lease_and_runs_table(tmp_path):
+    """A PushT-M lease has its own headline names (it does not replace PushT's GPU-minutes); DP-C,
+    which reads frames, is not charged the VAE and latent-cache stages; the runs table has one row per
+    model with its samples seen, GPU-minutes, card and score, and the lease's command."""
+    mr = _mod()
+    res = tmp_path / "results"
+    _lease(res / "a", "2026-12-21", {"uva": 0.3, "dpc": 0.5})
+    _lease(res / "m", "2026-12-22", {"uva": 0.2, "dpc": 0.25}, task="pusht_m")
+    s = mr.headline_summary(res)
+    assert s["pusht_uva_mean_score"]["value"] == 0.3 and s["pushtm_uva_mean_score"]["value"] == 0.2
+    assert s["pushtm_dpc_mean_score"]["value"] == 0.25 and s["pusht_dpc_mean_score"]["value"] == 0.5
+    assert s["pusht_uva_gpu_minutes"]["date"] == "2026-12-21" and s["pushtm_uva_gpu_minutes"]["date"] == "2026-12-22"
+    rows = {
+        (r["lease"], r["variant"]): r
+        for r in mr._lease_rows(res / "m", json.loads((res / "m" / "run_info.json").read_text()))
+    }
+    assert rows[("m", "dpc")]["gpu_minutes"] == (60 + 600 + 60) / 60  # data + own training + own eval
+    assert rows[("m", "uva")]["gpu_minutes"] == (60 + 120 + 30 + 600 + 60) / 60
+    md = "\n".join(mr.runs_table(mr.collect([res])["run"]))
+    dpc_m = next(x for x in md.splitlines() if x.startswith("| m | DP-C | pusht_m |"))
+    assert "| 4,000 x 32 | 128 k | 12.0 | NVIDIA H200 | 2026-12-22 | **0.25** [0.40, 0.60] (n=50) |" in dpc_m
+    assert "- m: `python launch/lease_pusht.py start ...`" in md
+    assert mr.curves(res)["dpc, PushT-M (NVIDIA H200, 2026-12-22)"][-1] == (128000, 0.25)
+
+
+def test_paired_differences_on_the_same_seeds(tmp_path):
+    """Each method against holding still and UVA against DP-C, per seed over the seeds both ran."""
+    mr = _mod()
+    runs = tmp_path / "runs"
+    per = {"UVA": [0.5, 0.4, 0.3, 0.2], "DP-C": [0.1, 0.1, 0.1, 0.1], "hold still": [0.1, 0.2, 0.1, 0.2]}
+    for m, scores in per.items():
+        d = runs / m.replace(" ", "_")
+        _summary(d, method=m, task="pusht_m", mean_score=sum(scores) / 4, n_episodes=4)
+        rows = [{"seed": 100000 + i, "max_reward": x, "success": False, "steps": 300} for i, x in enumerate(scores)]
+        (d / "per_seed.json").write_text(json.dumps(rows))
+    r = mr.paired_difference(per["UVA"], per["DP-C"])
+    assert abs(r["mean"] - 0.25) < 1e-9 and r["higher"] == 4 and r["lower"] == 0
+    assert 0.1 < r["ci95"][0] <= 0.25 <= r["ci95"][1] < 0.4
+    md = "\n".join(mr.paired_table(mr.collect([runs])["policy"]))
+    assert "| pusht_m | UVA − hold still | +0.200 [" in md and "| 4 | 4 / 0 |" in md
+    assert "| pusht_m | DP-C − hold still | -0.050 [" in md and "| 4 | 0 / 2 |" in md
+    assert "| pusht_m | UVA − DP-C | +0.250 [" in md and "UVA-action" not in md

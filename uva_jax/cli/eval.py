@@ -5,6 +5,8 @@ the same seeds for every method (Diffusion Policy's legacy initial-state sampler
 and success rate with 95 % intervals, per-seed JSON and rollout videos of the first k episodes in
 ``--out``. ``--disturbance background|distractors|goal_color`` changes the rendering (trained on
 the normal look); ``--backend gym`` runs gym-pusht 0.1.8 instead of MJX (cross-simulator check).
+``--hold-still`` (no checkpoint) scores the trivial baseline on the same seeds: the agent commanded
+to stay where it starts (its score is about the T's initial overlap with the goal).
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from uva_jax.cli.common import ArgumentParser, cli_path, run
+
+HOLD_STILL_ACTION_STEPS = 8  # re-planning period of the hold-still baseline (it commands its own position)
 
 
 def default_method_name(model) -> str:
@@ -30,13 +34,20 @@ def _policy_cmd(args: argparse.Namespace) -> int:
 
     from uva_jax.envs import samplers
     from uva_jax.evaluation.disturbances import render_options
-    from uva_jax.evaluation.runner import RunnerConfig, evaluate
+    from uva_jax.evaluation.runner import RunnerConfig, constant_policy, evaluate
     from uva_jax.serving.policy import Policy
 
-    overrides = {}
-    if args.num_steps is not None:
-        overrides["num_steps"] = args.num_steps
-    pol = Policy.from_checkpoint(args.checkpoint, **overrides)
+    if args.hold_still:  # the trivial baseline: the agent held where it starts, no model
+        if args.checkpoint is not None or args.all_checkpoints:
+            raise SystemExit("uva-eval policy: --hold-still takes no --checkpoint / --all-checkpoints")
+        pol = None
+    elif args.checkpoint is None:
+        raise SystemExit("uva-eval policy: --checkpoint DIR is required (or --hold-still for the trivial baseline)")
+    else:
+        overrides = {}
+        if args.num_steps is not None:
+            overrides["num_steps"] = args.num_steps
+        pol = Policy.from_checkpoint(args.checkpoint, **overrides)
     seeds = list(range(args.seed_start, args.seed_start + args.episodes))
     init = samplers.states_for_seeds(seeds, args.sampler)
     goals = None
@@ -54,8 +65,8 @@ def _policy_cmd(args: argparse.Namespace) -> int:
 
         backend = GymPushTBackend(args.episodes)
     rc = RunnerConfig(
-        n_obs_steps=pol.n_obs_steps,
-        n_action_steps=pol.n_action_steps,
+        n_obs_steps=pol.n_obs_steps if pol else 1,
+        n_action_steps=pol.n_action_steps if pol else HOLD_STILL_ACTION_STEPS,
         max_steps=args.max_steps,
         n_video=args.videos,
         progress=not args.no_progress,
@@ -63,20 +74,19 @@ def _policy_cmd(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.all_checkpoints:
         return _policy_over_checkpoints(args, pol, backend, init, seeds, goals, rc, out)
-    res = evaluate(
-        backend, pol.runner_policy(), None, init, jax.random.key(args.seed), seeds=seeds, goals=goals, config=rc
-    )
+    policy = pol.runner_policy() if pol else constant_policy(HOLD_STILL_ACTION_STEPS)
+    res = evaluate(backend, policy, None, init, jax.random.key(args.seed), seeds=seeds, goals=goals, config=rc)
     res.write(out)
     s = res.summary()
     s.update(
-        checkpoint=str(args.checkpoint),
+        checkpoint=str(args.checkpoint) if pol else None,
         task=args.task,
         backend=args.backend,
         disturbance=args.disturbance,
         seeds=[seeds[0], seeds[-1]],
-        action_steps=pol.num_steps,
-        method=args.method or default_method_name(pol.model),
-        n_history=int(getattr(pol.model.config, "n_history", 0) or pol.n_obs_steps),
+        action_steps=pol.num_steps if pol else None,
+        method=args.method or (default_method_name(pol.model) if pol else "hold still"),
+        n_history=int(getattr(pol.model.config, "n_history", 0) or pol.n_obs_steps) if pol else 0,
     )
     (out / "summary.json").write_text(json.dumps(s, indent=2))
     lo, hi = s["success_ci95"]
@@ -273,8 +283,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = ArgumentParser(prog="uva-eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     q = sub.add_parser("policy", help="closed-loop policy evaluation (MJX or gym-pusht)")
+    q.add_argument("--checkpoint", type=cli_path, help="a checkpoints/ dir (uva-train, uva-convert) or a step dir")
     q.add_argument(
-        "--checkpoint", required=True, type=cli_path, help="a checkpoints/ dir (uva-train, uva-convert) or a step dir"
+        "--hold-still",
+        action="store_true",
+        help="score the trivial baseline instead of a checkpoint: the agent held where it starts, same seeds",
     )
     q.add_argument("--task", default="pusht", choices=["pusht", "pusht_m"])
     q.add_argument("--episodes", type=int, default=50)
