@@ -2,6 +2,7 @@
 longer CPU run"):
 
     python benchmarks/head_diagnostics.py --checkpoint RUN/uva/checkpoints --data RUN/data [--windows 64]
+    python benchmarks/head_diagnostics.py --checkpoint RUN/uva/checkpoints       # no data: 6. only
 
 Prints, on held-out (video) and training (actions) windows:
 1. the video head's eps / x0 relative errors per diffusion step t (all future tokens masked);
@@ -10,7 +11,11 @@ Prints, on held-out (video) and training (actions) windows:
    and with another window's;
 4. how much the history tokens, Z and the action aggregator's output vary across windows
    (std over windows / mean magnitude), at random init and trained;
-5. the gradient norms of the policy loss per parameter group.
+5. the gradient norms of the policy loss per parameter group;
+6. the action aggregator's liveness: how many ``conv_0`` units fire (pre-activation > 0) for some
+   token of some window, and the fraction of its pre-activations that are positive (with the
+   official ReLU, 0 units = a dead action path: docs/FIDELITY.md "Dead aggregator"). Without
+   ``--data`` it runs alone, on random latent windows of the model's input spec.
 """
 
 from __future__ import annotations
@@ -35,11 +40,18 @@ def rel(a, b) -> float:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--data", required=True)
+    p.add_argument("--data", default=None, help="the run's dataset (without it: the liveness probe only)")
     p.add_argument("--windows", type=int, default=64)
     args = p.parse_args()
     ld = load_checkpoint(args.checkpoint)
     m, params, cfg = ld.model, ld.params, ld.model.config
+    if args.data is None:
+        from uva_jax.models.spec import fake_batch
+
+        liveness(
+            m, params, fake_batch(cfg, args.windows, seed=0, moments=True), f"{args.windows} random latent windows"
+        )
+        return 0
     net = m._net(params)
     d = gd.make_diffusion(cfg.video_head.train_steps, "", cfg.video_head.noise_schedule)
     n = args.windows
@@ -105,7 +117,21 @@ def main() -> int:
     for name, p_ in (("init", init), ("trained", params)):
         sp = diagnostics.aggregator_spread(m, p_, tr)
         print(f"  {name:>7}: history tokens {sp['history']:.3f}, Z {sp['z']:.3f}, aggregator {sp['aggregator']:.3f}")
+    liveness(m, params, tr, f"{n} train windows")
     return 0
+
+
+def liveness(m, params, batch, what: str) -> None:
+    cfg = m.config
+    b = next(iter(batch.values())).shape[0]
+    z = m.features(params, batch, jax.random.key(0), mode="policy", mask=jnp.ones((b, cfg.tokens_per_frame), bool))
+    agg = m._net(params).action_head.agg
+    pre = agg.conv_0(z.reshape(b * cfg.n_future, cfg.grid, cfg.grid, -1))
+    alive = diagnostics.conv_alive_units(m, params, batch)
+    print(
+        f"action aggregator ({cfg.action_agg_act}), {what}: conv_0 units alive {int(alive.sum())} / {alive.size}, "
+        f"pre-activations > 0: {float((pre > 0).mean()):.1%}"
+    )
 
 
 if __name__ == "__main__":

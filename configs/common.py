@@ -121,6 +121,7 @@ def model(**kw) -> mlc.ConfigDict:
         predict_action=True,
         predict_video=True,
         action_agg_pool=4,
+        action_agg_act="relu",  # the official conv_fc; docs/FIDELITY.md "Dead aggregator"
         text_dim=0,
         text_tokens=64,
         label_drop_prob=0.1,

@@ -4,6 +4,8 @@ it; ``shuffle_history`` moves observations only."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -86,3 +88,42 @@ def test_gap_opens_when_the_model_learns_from_its_history():
     assert after["gap"] > 0.1 and after["shuffled"] > 1.5 * after["true"], after
     spread = diagnostics.aggregator_spread(m, params, batch)
     assert spread["aggregator"] > 0.05, spread
+
+
+def _kill_conv(m, params, batch):
+    """The aggregator's conv_0 biases set 0.5 below each unit's turn-on point on
+    ``batch``: every ReLU unit off for these windows, while a smooth activation still varies."""
+    p = jax.tree.map(lambda x: x, params)
+    conv = p["action_head"]["agg"]["conv_0"]
+    conv["bias"] = jnp.zeros_like(conv["bias"])
+    cfg = m.config
+    z = m.features(p, batch, jax.random.key(0), mode="policy", mask=jnp.ones((4, cfg.tokens_per_frame), bool))
+    agg = m._net(p).action_head.agg
+    pre = agg.conv_0(z.reshape(4 * cfg.n_future, cfg.grid, cfg.grid, -1)).max(axis=(0, 1, 2))
+    conv["bias"] = -pre - 0.5
+    return p
+
+
+def test_a_dead_relu_aggregator_is_reported_and_cuts_the_action_path():
+    """A ``conv_0`` whose ReLUs are all off (as in a GPU-trained ``small`` UVA-action) passes a
+    constant condition: the diagnostic reports 0 units alive, the shuffled-history gap is 0 and no
+    action-loss gradient reaches the trunk. GELU (``action_agg_act``) on the same weights is not dead."""
+    cfg = tiny_model_config()
+    m = UVA(cfg)
+    params = perturb_heads(m.init(jax.random.key(0)), jax.random.key(1), scale=0.3)
+    batch = make_batch(cfg, jax.random.key(2), batch=4, frames=False)
+    assert diagnostics.aggregator_alive(m, params, [batch]) > 0.5
+    dead = _kill_conv(m, params, batch)
+    assert diagnostics.aggregator_alive(m, dead, [batch]) == 0.0
+    assert diagnostics.aggregator_spread(m, dead, batch)["aggregator"] == 0.0
+    gap = diagnostics.conditioning_gap(m, dead, [batch, batch])
+    assert abs(gap["gap"]) < 1e-6 * max(1.0, gap["true"]), gap
+    grads = jax.grad(lambda p: m.compute_loss(p, batch, jax.random.key(3), mode="policy", train=False)[0])(dead)
+    assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(grads["trunk"]))
+
+    mg = UVA(dataclasses.replace(cfg, action_agg_act="gelu"))
+    assert diagnostics.aggregator_spread(mg, dead, batch)["aggregator"] > 0.0  # GELU(x) != const for x << 0
+    g = jax.grad(lambda p: mg.compute_loss(p, batch, jax.random.key(3), mode="policy", train=False)[0])(dead)
+    assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g["trunk"])) > 0.0
+    with pytest.raises(ValueError, match="action_agg_act"):
+        dataclasses.replace(cfg, action_agg_act="tanh").validate()

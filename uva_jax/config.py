@@ -10,6 +10,8 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+AGG_ACTIVATIONS = ("relu", "gelu", "silu", "leaky_relu")  # ModelConfig.action_agg_act
+
 TASK_MODES = (
     "policy",
     "video",
@@ -144,6 +146,10 @@ class UVAConfig:
     predict_action: bool = True  # stage 2 (False = stage-1 video-only model without action head)
     predict_video: bool = True
     action_agg_pool: int = 4  # action head: adaptive average pool of each frame's token grid
+    # action head: the aggregator's activations. "relu" is the official conv_fc; with it a short
+    # from-scratch run can kill every conv unit (docs/FIDELITY.md "Dead aggregator"), after which the
+    # action head's condition is a constant and no action-loss gradient reaches the trunk.
+    action_agg_act: str = "relu"
     # Optional inputs (all off for PushT).
     text_dim: int = 0  # 512 for CLIP ViT-B/32 text features; 0 disables language tokens
     text_tokens: int = 64
@@ -231,6 +237,8 @@ class UVAConfig:
         hg = max(self.n_history, self.n_future) % min(self.n_history, self.n_future)
         if hg:
             err("n_history", f"{self.n_history} history frames cannot be aligned to {self.n_future} future frames")
+        if self.action_agg_act not in AGG_ACTIVATIONS:
+            err("action_agg_act", f"{self.action_agg_act!r} is not one of {', '.join(AGG_ACTIVATIONS)}")
         if self.grid % self.action_agg_pool:
             err("action_agg_pool", f"token grid {self.grid} not divisible by pool {self.action_agg_pool}")
         if self.trunk.width % self.trunk.num_heads:

@@ -2,7 +2,8 @@
 
 Z (B, T*S, D) -> per frame conv3x3 + ReLU + adaptive avg-pool (P x P) -> flatten -> MLP -> (B, T, D)
 -> Linear over time (T frames -> A actions) -> MLP -> (B, A, D): one condition per action, each
-denoised by its own row of a ``SimpleMLPAdaLN``.
+denoised by its own row of a ``SimpleMLPAdaLN``. ``act`` replaces the three ReLUs (the official
+choice, the default) for the small configs, whose short runs can kill every ReLU of ``conv_0``.
 
 The flatten order here is (h, w, c) (NHWC); the official one is (c, h, w). ``fc_0``'s kernel rows
 are permuted by the checkpoint converter.
@@ -18,9 +19,21 @@ from uva_jax.models.layers import torch_default_bias_init, torch_default_kernel_
 
 Array = jax.Array
 
+ACTIVATIONS = {
+    "relu": jax.nn.relu,
+    "gelu": lambda x: jax.nn.gelu(x, approximate=False),
+    "silu": jax.nn.silu,
+    "leaky_relu": lambda x: jax.nn.leaky_relu(x, 0.01),
+}
+
 
 class ActionAggregator(nnx.Module):
-    def __init__(self, dim: int, grid: int, n_frames: int, n_actions: int, pool: int, *, rngs: nnx.Rngs):
+    def __init__(
+        self, dim: int, grid: int, n_frames: int, n_actions: int, pool: int, *, act: str = "relu", rngs: nnx.Rngs
+    ):
+        if act not in ACTIVATIONS:
+            raise ValueError(f"ActionAggregator: act {act!r} is not one of {', '.join(ACTIVATIONS)}")
+        self.act_name = act
         self.grid = grid
         self.pool = pool
         self.n_frames = n_frames
@@ -43,9 +56,17 @@ class ActionAggregator(nnx.Module):
         b, n, d = z.shape
         t, g, p = self.n_frames, self.grid, self.pool
         x = z.reshape(b * t, g, g, d)  # rows = first spatial index (official "b (w h) c -> b w h c")
-        x = jax.nn.relu(self.conv_0(x))
+        act = ACTIVATIONS[self.act_name]
+        x = act(self.conv_0(x))
         x = x.reshape(b * t, p, g // p, p, g // p, d).mean(axis=(2, 4))  # adaptive avg pool -> (p, p)
-        x = self.fc_2(jax.nn.relu(self.fc_0(x.reshape(b * t, p * p * d))))
+        x = self.fc_2(act(self.fc_0(x.reshape(b * t, p * p * d))))
         x = x.reshape(b, t, d)
         x = jnp.swapaxes(self.interpolate(jnp.swapaxes(x, 1, 2)), 1, 2)  # (B, A, D)
-        return self.refine_2(jax.nn.relu(self.refine_0(x)))
+        return self.refine_2(act(self.refine_0(x)))
+
+    def conv_alive(self, z: Array) -> Array:
+        """Per ``conv_0`` unit (D,): whether its pre-activation is > 0 anywhere in ``z``'s windows. A
+        ReLU unit that is never positive passes neither signal nor gradient."""
+        b, n, d = z.shape
+        x = self.conv_0(z.reshape(b * self.n_frames, self.grid, self.grid, d))
+        return (x > 0).any(axis=(0, 1, 2))

@@ -49,7 +49,9 @@ Params = dict[str, Any]
 class ActionHead(nnx.Module):
     def __init__(self, cfg: UVAConfig, out_dim: int, *, rngs: nnx.Rngs):
         d = cfg.trunk.width
-        self.agg = ActionAggregator(d, cfg.grid, cfg.n_future, cfg.n_actions, cfg.action_agg_pool, rngs=rngs)
+        self.agg = ActionAggregator(
+            d, cfg.grid, cfg.n_future, cfg.n_actions, cfg.action_agg_pool, act=cfg.action_agg_act, rngs=rngs
+        )
         self.net = SimpleMLPAdaLN(out_dim, cfg.action_head.width, d, cfg.action_head.depth, rngs=rngs)
 
 

@@ -7,6 +7,10 @@ at every validation as ``val/policy_gap``):
 * :func:`aggregator_spread`: how much the action head's condition (the ``conv_fc`` aggregation of
   Z) varies across windows, relative to its magnitude (std over windows / mean |value|). Near 0,
   the action head receives the same condition whatever the observation.
+* :func:`aggregator_alive`: the fraction of the aggregator's ``conv_0`` units whose pre-activation
+  is positive for some token of some window (the trainer logs it as ``val/agg_alive``). With the
+  official ReLU, 0 means a dead action path: a constant condition and no action-loss gradient into
+  the trunk (seen in a GPU-trained ``small`` UVA-action, docs/FIDELITY.md "Dead aggregator").
 """
 
 from __future__ import annotations
@@ -81,3 +85,21 @@ def aggregator_spread(model: Any, params: Any, batch: Mapping[str, Any], key: ja
         return float(x.std(0).mean() / (jnp.abs(x).mean() + 1e-9))
 
     return {"history": spread(hist), "z": spread(z), "aggregator": spread(agg)}
+
+
+def conv_alive_units(model: Any, params: Any, batch: Mapping[str, Any], key: jax.Array | None = None) -> jax.Array:
+    """(D,) bool: which ``conv_0`` units of the action aggregator are positive somewhere on
+    ``batch``'s policy-mode Z (future all masked, eval; jit-able). A ReLU unit never positive is dead."""
+    cfg = model.config
+    key = jax.random.key(0) if key is None else key
+    b = _batch_size(batch)
+    z = model.features(params, batch, key, mode="policy", mask=jnp.ones((b, cfg.tokens_per_frame), bool))
+    return model._net(params).action_head.agg.conv_alive(z)
+
+
+def aggregator_alive(
+    model: Any, params: Any, batches: Sequence[Mapping[str, Any]], key: jax.Array | None = None
+) -> float:
+    """Fraction of ``conv_0`` units alive (:func:`conv_alive_units`) on any of ``batches``."""
+    alive = [np.asarray(conv_alive_units(model, params, b, key)) for b in batches]
+    return float(np.logical_or.reduce(alive).mean())
