@@ -347,6 +347,7 @@ def test_observability_val_samples_rollouts_and_grad_accum(tiny_dataset, tmp_pat
     assert len(tr) == 2 and all(k in tr[0] for k in ("loss", "lr", "grad_norm", "samples_per_s", "loss/policy_planner"))
     val = [r for r in recs if r["split"] == "val"]
     assert val and np.isfinite(val[0]["loss/policy_planner"])
+    assert 0.0 < val[0]["agg_alive"] <= 1.0  # the action aggregator's conv units that fire (not dead)
     ev_rec = [r for r in recs if r["split"] == "eval"]
     assert ev_rec and 0.0 <= ev_rec[0]["mean_score"] <= 1.0
     assert list((tmp_path / "wd" / "samples").glob("step_*.gif"))

@@ -509,7 +509,7 @@ def _validate(setup: Setup, state: TrainState, val: list[dict[str, np.ndarray]])
             g = diagnostics.conditioning_gap(model, params, batches, loss_fn=lambda p, b, k: policy(p, b, k)["loss"])
             out["loss/policy_shuffled_history"] = g["shuffled"]
             out["policy_gap"] = g["gap"]  # both losses over the same batches (windows of >= 2)
-    if "policy" in fns and hasattr(model, "features") and getattr(setup.model_cfg, "predict_action", True):
+    if hasattr(model, "features") and getattr(setup.model_cfg, "predict_action", True):
         alive_fn = getattr(setup, "_alive_fn", None)
         if alive_fn is None:  # the action path's liveness: 0 = the aggregator passes nothing
             alive_fn = setup._alive_fn = jax.jit(lambda p, b: diagnostics.conv_alive_units(model, p, b))
