@@ -76,6 +76,18 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_SEND_TIMEOUT_S,
         help="close a connection whose client does not read a reply within this (default 10; 0 = never)",
     )
+    p.add_argument(
+        "--rtc-delay",
+        type=int,
+        default=None,
+        metavar="D",
+        help="real-time chunking for an inference delay of D control steps (with --checkpoint): requests then carry\n"
+        "'action_prefix' (P, act_dim), the previous chunk's actions for this chunk's first P steps, and the\n"
+        "reply's first D actions equal it (uva_jax.serving.rtc); default: the plain policy",
+    )
+    p.add_argument(
+        "--rtc-width", type=int, default=2, metavar="W", help="with --rtc-delay: actions softly pulled to the prefix"
+    )
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     return p
 
@@ -99,6 +111,8 @@ class _InferAsBatch:
 
 
 def load_policy(args: argparse.Namespace) -> Any:
+    if getattr(args, "rtc_delay", None) is not None and args.export:
+        raise ValueError("--rtc-delay needs --checkpoint (an export holds the plain sampling program only)")
     if args.export:
         from uva_jax.serving.exported import load_export
 
@@ -107,6 +121,10 @@ def load_policy(args: argparse.Namespace) -> Any:
         from uva_jax.serving.policy import Policy
 
         policy = Policy.from_checkpoint(args.checkpoint)
+    if getattr(args, "rtc_delay", None) is not None:
+        from uva_jax.serving.rtc import RTCPolicy
+
+        policy = RTCPolicy(policy, delay=args.rtc_delay, width=args.rtc_width)
     return policy if hasattr(policy, "infer_batch") else _InferAsBatch(policy)
 
 

@@ -243,6 +243,7 @@ def p_sample_loop(
     x0_clip: float = 0.0,
     unroll: int = 1,
     step_inputs: Any = None,
+    inpaint: tuple[Array, Array] | None = None,
 ) -> Array:
     """Ancestral sampling from ``noise`` over all (respaced) steps in one ``fori_loop``.
 
@@ -251,9 +252,29 @@ def p_sample_loop(
     ``step_inputs``: optional pytree with a leading axis of ``num_steps``, one slice per loop step
     ``j`` (model step ``loop_timesteps(d)[j]``), computed before the loop; ``model_fn`` is then
     called as ``model_fn(x, t, step_inputs[j])``.
+    ``inpaint``: ``(known, weight)``, known x0 values (rows, C) and per-row (or per-entry) weights
+    in [0, 1] that broadcast against them: after every step the sample is replaced by
+    ``weight * q(x_{t-1} | known) + (1 - weight) * x_{t-1}`` (RePaint's replacement with a soft
+    mask; ``known`` itself after the last step), so weight-1 entries end exactly at ``known``
+    and weight-0 entries are untouched: with all weights 0 the result equals the plain loop's.
+    Its noise comes from keys folded off the loop's, so the plain stream is not shifted.
     """
     n = d.num_steps
     rows = noise.shape[:-1]
+    if inpaint is not None:
+        known = jnp.asarray(inpaint[0], jnp.float32)
+        weight = jnp.broadcast_to(jnp.asarray(inpaint[1], jnp.float32), known.shape)
+        if known.shape != noise.shape:
+            raise ValueError(f"inpaint: known values {known.shape} do not match the sample {noise.shape}")
+
+    def replace(x: Array, i: Array, key: Array) -> Array:
+        if inpaint is None:
+            return x
+        prev = jnp.maximum(i - 1, 0)
+        eps = jax.random.normal(jax.random.fold_in(key, 1), x.shape, x.dtype)
+        noisy = q_sample(d, known, jnp.full(rows, prev, jnp.int32), eps)
+        target = jnp.where(i > 0, noisy, known)
+        return weight * target + (1.0 - weight) * x
 
     def body(j: int, carry: tuple[Array, Array]) -> tuple[Array, Array]:
         x, k = carry
@@ -270,7 +291,7 @@ def p_sample_loop(
         z = jax.random.normal(sub, x.shape, x.dtype)
         nonzero = (i != 0).astype(x.dtype)
         x = p["mean"] + nonzero * jnp.exp(0.5 * p["log_variance"]) * z * temperature
-        return x, k
+        return replace(x, i, sub), k
 
     u = n if unroll == 0 else max(1, min(int(unroll), n))
     x, _ = jax.lax.fori_loop(0, n, body, (noise.astype(jnp.float32), key), unroll=u)

@@ -464,6 +464,7 @@ class UVA:
         num_steps: str | int | None,
         temperature: float | None,
         clip: bool,
+        inpaint: tuple[Array, Array] | None = None,
     ) -> Array:
         cfg = self.config
         hc = cfg.video_head if head == "video" else cfg.action_head
@@ -489,6 +490,7 @@ class UVA:
                 x0_clip=hc.x0_clip,
                 unroll=hc.sample_unroll,
                 step_inputs=pre,
+                inpaint=inpaint,
             )
 
         def precomputed() -> Array:
@@ -519,10 +521,28 @@ class UVA:
         return True
 
     def _actions_from_z(
-        self, net: UVANet, z: Array, z_u: Array | None, key: Array, num_steps: Any, temperature: float | None
+        self,
+        net: UVANet,
+        z: Array,
+        z_u: Array | None,
+        key: Array,
+        num_steps: Any,
+        temperature: float | None,
+        inpaint: tuple[Array, Array] | None = None,
     ) -> Array:
         cfg = self.config
         b = z.shape[0]
+        rows = None
+        if inpaint is not None:
+            known, weight = (jnp.asarray(v, jnp.float32) for v in inpaint)
+            shapes = ((b, cfg.n_actions), (cfg.n_actions,))
+            if known.shape != (b, cfg.n_actions, cfg.act_dim) or weight.shape not in shapes:
+                raise ValueError(
+                    f"inpaint: known actions must be ({b}, {cfg.n_actions}, {cfg.act_dim}) and weights "
+                    f"({b}, {cfg.n_actions}) or ({cfg.n_actions},); got {known.shape} and {weight.shape}"
+                )
+            weight = jnp.broadcast_to(weight, (b, cfg.n_actions))
+            rows = (known.reshape(b * cfg.n_actions, cfg.act_dim), weight.reshape(b * cfg.n_actions, 1))
         cond = net.action_head.agg(z).reshape(b * cfg.n_actions, -1)
         cond_u = None if z_u is None else net.action_head.agg(z_u).reshape(b * cfg.n_actions, -1)
         a = self._sample_rows(
@@ -535,6 +555,7 @@ class UVA:
             num_steps=num_steps,
             temperature=temperature,
             clip=cfg.action_head.clip_denoised,
+            inpaint=rows,
         )
         return a.reshape(b, cfg.n_actions, cfg.act_dim)
 
@@ -546,9 +567,13 @@ class UVA:
         *,
         num_steps: int | str | None = None,
         temperature: float | None = None,
+        inpaint: tuple[Array, Array] | None = None,
     ) -> Array:
         """Policy: one trunk pass (future fully fake), action diffusion, no video head / VAE decode.
 
+        ``inpaint``: ``(known (B, n_actions, act_dim) normalised, weight (B, n_actions))``: the
+        chunk is sampled with weight-1 actions fixed to ``known`` and fractional weights pulled
+        towards it (``diffusion.p_sample_loop``; real-time chunking, ``serving.rtc``).
         Returns normalised actions (B, n_actions, act_dim) in [-1, 1]."""
         cfg = self.config
         check_inputs(cfg, obs, "obs")
@@ -563,7 +588,7 @@ class UVA:
         z_u = None
         if self._uncond(cfg.action_cfg):
             z_u = net.trunk(self._with_text_drop(inp))
-        return self._actions_from_z(net, z, z_u, k_a, num_steps, temperature)
+        return self._actions_from_z(net, z, z_u, k_a, num_steps, temperature, inpaint)
 
     @staticmethod
     def _with_text_drop(inp: TrunkInputs) -> TrunkInputs:
