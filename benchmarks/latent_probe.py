@@ -59,7 +59,7 @@ def errors(pred: np.ndarray, state: np.ndarray) -> dict[str, float]:
 
 
 def ridge(xtr: np.ndarray, ytr: np.ndarray, xte: np.ndarray, lam: float) -> np.ndarray:
-    mu, sd = xtr.mean(0), xtr.std(0) + 1e-6
+    mu, sd = xtr.mean(0), np.maximum(xtr.std(0), 1e-2)  # constant inputs (pixels) stay finite
     a, b = (xtr - mu) / sd, (xte - mu) / sd
     a1, b1 = np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))]
     w = np.linalg.solve(a1.T @ a1 + lam * np.eye(a1.shape[1]), a1.T @ ytr)
@@ -68,7 +68,7 @@ def ridge(xtr: np.ndarray, ytr: np.ndarray, xte: np.ndarray, lam: float) -> np.n
 
 def mlp(xtr: np.ndarray, ytr: np.ndarray, xte: np.ndarray, steps: int, seed: int = 0) -> np.ndarray:
     """A 2-layer MLP (256 GELU units) fitted by Adam on MSE of standardised targets."""
-    mu, sd = xtr.mean(0), xtr.std(0) + 1e-6
+    mu, sd = xtr.mean(0), np.maximum(xtr.std(0), 1e-2)  # constant inputs (pixels) stay finite
     ym, ys = ytr.mean(0), ytr.std(0) + 1e-6
     a, b = jnp.asarray((xtr - mu) / sd, jnp.float32), jnp.asarray((xte - mu) / sd, jnp.float32)
     y = jnp.asarray((ytr - ym) / ys, jnp.float32)
@@ -119,15 +119,40 @@ def probe(vae: str, data: str, max_frames: int, mlp_steps: int) -> dict:
     return row
 
 
+def probe_pixels(data: str, res: int, max_frames: int, mlp_steps: int) -> dict:
+    """The same probes from the frames themselves, bilinearly resized to ``res`` (what a VAE of
+    that resolution is given): how much of the state the input still shows."""
+    from uva_jax.training.vae_trainer import preprocess
+
+    ftr, str_ = frames_and_state(data, "train", max_frames)
+    fte, ste = frames_and_state(data, "val", max_frames // 4)
+
+    def flat(f: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.asarray(preprocess(f[i : i + 256], res)) for i in range(0, len(f), 256)]).reshape(
+            len(f), -1
+        )
+
+    xtr, xte, ytr = flat(ftr), flat(fte), targets(str_)
+    row = {"vae": f"pixels@{res}", "resolution": res, "latent_shape": [res, res, 3]}
+    row["n_train"], row["n_heldout"] = len(ftr), len(fte)
+    row["mean"] = errors(np.broadcast_to(ytr.mean(0), (len(fte), ytr.shape[1])), ste)
+    row["ridge"] = errors(ridge(xtr, ytr, xte, lam=10.0), ste)
+    if mlp_steps:
+        row["mlp"] = errors(mlp(xtr, ytr, xte, mlp_steps), ste)
+    return row
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--data", required=True, help="a dataset with a 'state' field (uva-demo's data/)")
-    p.add_argument("--vae", action="append", required=True, help="a uva-train-vae workdir (repeatable)")
+    p.add_argument("--vae", action="append", default=[], help="a uva-train-vae workdir (repeatable)")
+    p.add_argument("--pixels", action="append", type=int, default=[], help="also probe the frames resized to RES")
     p.add_argument("--max-frames", type=int, default=8000)
     p.add_argument("--mlp-steps", type=int, default=3000, help="0: ridge only")
     p.add_argument("--json", default="", help="also write the rows here")
     a = p.parse_args()
     rows = [probe(v, a.data, a.max_frames, a.mlp_steps) for v in a.vae]
+    rows += [probe_pixels(a.data, r, a.max_frames, a.mlp_steps) for r in a.pixels]
     print(f"device: {jax.devices()[0].device_kind}")
     print("| VAE | res | latent | probe | agent RMS px | block RMS px | angle median deg |")
     print("| --- | ---: | --- | --- | ---: | ---: | ---: |")

@@ -34,30 +34,50 @@ from uva_jax.serving.rtc import RTCPolicy  # noqa: E402
 
 
 def plot(rows: list[dict], out: Path) -> None:
-    import matplotlib
+    """Two panels drawn with PIL: mean score vs d (hold still dashed) and the chunk-switch jump vs d."""
+    from PIL import Image, ImageDraw
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    w, h, pad = 440, 340, 54
+    img = Image.new("RGB", (2 * w, h), "white")
+    d = ImageDraw.Draw(img)
+    runs = [x for x in rows if "mean_score" in x and x["scheme"] in SCHEMES]
+    dmax = max((x["delay"] for x in rows), default=1) or 1
+    colors = {"sync": "#1f77b4", "naive": "#d62728", "rtc": "#2ca02c"}
+    jmax = max((x["boundary_jump_px"] for x in runs), default=1.0) * 1.15
+    hold = next((x["mean_score"] for x in rows if x["scheme"] == "hold_still"), None)
+    smax = max([x["mean_score"] for x in runs] + [hold or 0.0]) * 1.25 or 1.0
+    for panel, (key, top, title) in enumerate(
+        [
+            ("mean_score", smax, "mean score vs delay d"),
+            ("boundary_jump_px", jmax, "|a_t - a_t-1| at chunk switch (px)"),
+        ]
+    ):
+        x0 = panel * w
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), dpi=120)
-    for scheme in SCHEMES:
-        r = [x for x in rows if x["scheme"] == scheme and "mean_score" in x]
-        if not r:
-            continue
-        d = [x["delay"] for x in r]
-        axes[0].plot(d, [x["mean_score"] for x in r], "o-", label=scheme)
-        axes[1].plot(d, [x["boundary_jump_px"] for x in r], "o-", label=scheme)
-    hold = [x for x in rows if x["scheme"] == "hold_still"]
-    if hold:
-        axes[0].axhline(hold[0]["mean_score"], color="gray", ls="--", label="hold still")
-    axes[0].set(xlabel="inference delay d (control steps)", ylabel="mean score")
-    axes[1].set(xlabel="inference delay d (control steps)", ylabel="mean |Δa| at chunk switch (px)")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
+        def xy(dl: float, y: float, x0: int = x0, top: float = top) -> tuple[float, float]:
+            return x0 + pad + dl / dmax * (w - 2 * pad), h - pad - y / top * (h - 2 * pad)
+
+        d.rectangle([x0 + pad, pad, x0 + w - pad, h - pad], outline="black")
+        d.text((x0 + pad, pad - 22), title, fill="black")
+        for k in range(dmax + 1):
+            d.text((xy(k, 0)[0] - 3, h - pad + 6), str(k), fill="black")
+        d.text((x0 + w // 2 - 40, h - pad + 22), "delay d (steps)", fill="black")
+        for k in range(5):
+            y = top * k / 4
+            d.text((x0 + 6, xy(0, y)[1] - 6), f"{y:.2f}" if top < 5 else f"{y:.0f}", fill="black")
+        if key == "mean_score" and hold is not None:
+            d.line([xy(0, hold), xy(dmax, hold)], fill="#999999")
+            d.text((xy(dmax, hold)[0] - 70, xy(0, hold)[1] - 14), "hold still", fill="#777777")
+        for i, scheme in enumerate(SCHEMES):
+            pts = sorted((x["delay"], x[key]) for x in runs if x["scheme"] == scheme)
+            c = colors[scheme]
+            if len(pts) > 1:
+                d.line([xy(*q) for q in pts], fill=c, width=2)
+            for q in pts:
+                px, py = xy(*q)
+                d.ellipse([px - 3, py - 3, px + 3, py + 3], fill=c)
+            d.text((x0 + w - pad - 60, pad + 8 + 14 * i), scheme, fill=c)
+    img.save(out)
 
 
 def main() -> int:
@@ -146,10 +166,7 @@ def main() -> int:
                 f"| {r['delay']} | {r['scheme']} | {r['period']} | {r['mean_score']:.3f} [{lo:.3f}, {hi:.3f}] | "
                 f"{r['boundary_jump_px']:.1f} | {r['step_jump_px']:.1f} |"
             )
-    try:
-        plot(rows, out / "rtc_delay.png")
-    except ImportError:
-        print("matplotlib not installed: no plot")
+    plot(rows, out / "rtc_delay.png")
     return 0
 
 
