@@ -208,3 +208,27 @@ def test_delayed_runner_schemes_on_a_toy_line():
         )
     # a delay at least the chunk's length cannot run asynchronously (the chunk arrives in the past)
     assert feasible("naive", 6, 2, 6) and feasible("sync", 6, 2, 6) is None and feasible("rtc", 3, 2, 6) is None
+
+
+def test_rtc_over_the_websocket_server(pol):
+    """uva-serve's path: the server derives its input spec from the RTC metadata, so the prefix is
+    required, checked and batched with the frames; the reply starts with the prefix."""
+    from uva_jax.serving.client import WebsocketClientPolicy
+    from uva_jax.serving.server import PolicyServer, spec_from_metadata
+
+    rtc = RTCPolicy(pol, delay=1, width=1)
+    srv = PolicyServer(
+        rtc, host="127.0.0.1", port=0, seed=3, input_spec=spec_from_metadata(rtc.metadata), max_wait_ms=1.0
+    ).start()
+    try:
+        with WebsocketClientPolicy("127.0.0.1", srv.port, timeout=120) as client:
+            assert client.get_server_metadata()["rtc"]["delay"] == 1
+            x = frames((4, 32, 32, 3), seed=2)
+            prefix = np.array([[200.0, 300.0], [210.0, 310.0], [220.0, 320.0]], np.float32)
+            out = client.infer({"pixels": x, PREFIX_KEY: prefix})
+            assert out["actions"].shape == (pol.model.config.n_actions, 2)
+            np.testing.assert_allclose(out["actions"][0], prefix[0], atol=1e-3)
+            with pytest.raises(Exception, match=PREFIX_KEY):  # the prefix is required in RTC mode
+                client.infer({"pixels": x})
+    finally:
+        srv.stop()
