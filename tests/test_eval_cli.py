@@ -143,3 +143,17 @@ def test_eval_policy_hold_still_baseline(tmp_path):
         main([*argv, "--checkpoint", str(tmp_path), "--out", str(out)])
     with pytest.raises(SystemExit, match="--checkpoint DIR is required"):
         main(["policy", "--out", str(out)])
+
+
+def test_eval_policy_under_inference_delay(tmp_path):
+    """``--delay D --delay-scheme rtc``: the delayed runner with the RTC wrapper; the summary says so."""
+    from uva_jax.cli.eval import main
+
+    _tiny_checkpoint(tmp_path / "ckpt")
+    out = tmp_path / "eval"
+    argv = ["policy", "--checkpoint", str(tmp_path / "ckpt"), "--episodes", "2", "--max-steps", "6", "--num-steps"]
+    argv += ["2", "--videos", "0", "--delay", "1", "--delay-scheme", "rtc", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["delay"] == 1 and s["scheme"] == "rtc" and s["period"] == 2 and s["boundary_jump_px"] >= 0
+    assert s["n_episodes"] == 2 and 0.0 <= s["mean_score"] <= 1.0

@@ -7,6 +7,8 @@ and success rate with 95 % intervals, per-seed JSON and rollout videos of the fi
 the normal look); ``--backend gym`` runs gym-pusht 0.1.8 instead of MJX (cross-simulator check).
 ``--hold-still`` (no checkpoint) scores the trivial baseline on the same seeds: the agent commanded
 to stay where it starts (its score is about the T's initial overlap with the goal).
+``--delay D --delay-scheme sync|naive|rtc`` runs the policy as if each call took D control steps
+(``uva_jax.evaluation.delay``); the summary adds the chunk-switch jump.
 """
 
 from __future__ import annotations
@@ -73,11 +75,39 @@ def _policy_cmd(args: argparse.Namespace) -> int:
     )
     out = Path(args.out)
     if args.all_checkpoints:
+        if args.delay:
+            raise SystemExit("uva-eval policy: --delay evaluates one checkpoint (not --all-checkpoints)")
         return _policy_over_checkpoints(args, pol, backend, init, seeds, goals, rc, out)
     policy = pol.runner_policy() if pol else constant_policy(HOLD_STILL_ACTION_STEPS)
-    res = evaluate(backend, policy, None, init, jax.random.key(args.seed), seeds=seeds, goals=goals, config=rc)
+    delayed = None
+    if args.delay:
+        if pol is None:
+            raise SystemExit("uva-eval policy: --delay needs --checkpoint (a policy whose calls take time)")
+        from uva_jax.evaluation.delay import evaluate_delayed
+
+        if args.delay_scheme == "rtc":
+            from uva_jax.serving.rtc import RTCPolicy
+
+            policy = RTCPolicy(pol, delay=args.delay, width=args.rtc_width).runner_policy()
+        delayed = evaluate_delayed(
+            backend,
+            policy,
+            None,
+            init,
+            jax.random.key(args.seed),
+            delay=args.delay,
+            scheme=args.delay_scheme,
+            seeds=seeds,
+            goals=goals,
+            config=rc,
+        )
+        res = delayed.result
+    else:
+        res = evaluate(backend, policy, None, init, jax.random.key(args.seed), seeds=seeds, goals=goals, config=rc)
     res.write(out)
     s = res.summary()
+    if delayed is not None:
+        s.update({k: v for k, v in delayed.summary().items() if k not in s})
     s.update(
         checkpoint=str(args.checkpoint) if pol else None,
         task=args.task,
@@ -313,6 +343,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="evaluate every kept step of --checkpoint (the papers' best-checkpoint protocol; checkpoints.json)",
     )
     q.add_argument("--no-progress", action="store_true")
+    q.add_argument(
+        "--delay",
+        type=int,
+        default=0,
+        help="simulate an inference delay of D control steps (uva_jax.evaluation.delay; 0: none)",
+    )
+    q.add_argument(
+        "--delay-scheme",
+        default="sync",
+        choices=["sync", "naive", "rtc"],
+        help="with --delay: wait for each call, switch to the new chunk at arrival, or real-time chunking",
+    )
+    q.add_argument("--rtc-width", type=int, default=2, help="with --delay-scheme rtc: soft-constrained actions")
     v = sub.add_parser("inverse", help="inverse dynamics on held-out windows: action L2 vs baselines")
     v.add_argument("--checkpoint", required=True, type=cli_path, help="a checkpoints/ dir (uva-train) or a step dir")
     v.add_argument(
