@@ -445,3 +445,40 @@ class StreamingPolicy:
             "batch_size": int(actions.shape[0]),
         }
         return {"actions": actions if self._batched else actions[0], "timing": timing}
+
+    def runner_policy(self) -> Callable[[Any, Mapping[str, np.ndarray], jax.Array], np.ndarray]:
+        """This streaming policy as a runner policy ``(params, obs_history, key) -> actions``
+        (``evaluation.runner.evaluate``; ``params`` ignored), encoding only the frames it has not
+        seen: the runner appends the executed steps' frames to its history between calls. Each call
+        checks that the history's older part equals the frames pushed so far (shifted by the
+        policy's ``n_action_steps``) and pushes only the new ones; anything else (the first call,
+        a new episode batch, another step count) resets and pushes the whole history, so the actions
+        are always those of ``Policy.runner_policy`` on the same history and key (up to float
+        reassociation)."""
+        n_new = self.policy.n_action_steps
+
+        def run(_params, obs_history, key):
+            hist = np.asarray(obs_history["pixels"])
+            n_obs = self.policy.layout.n_obs_steps
+            if hist.ndim != 5 or hist.shape[1] != n_obs:
+                raise ValueError(
+                    f"obs_history['pixels']: expected (B, {n_obs}, H, W, C) (n_obs_steps = {n_obs}); "
+                    f"got {_fmt_shape(hist.shape)}"
+                )
+            window = self._window() if self.t else []
+            ok = (
+                self.t > 0
+                and 0 < n_new < n_obs
+                and self._batch == hist.shape[0]
+                and all(np.array_equal(hist[:, j], self._frames[window[j + n_new]]) for j in range(n_obs - n_new))
+            )
+            if ok:
+                for i in range(n_obs - n_new, n_obs):
+                    self.push(hist[:, i])
+            else:
+                self.reset()
+                for i in range(n_obs):
+                    self.push(hist[:, i])
+            return self.infer(key=key)["actions"]
+
+        return run

@@ -1,0 +1,170 @@
+"""Wall time of a closed-loop PushT evaluation with a UVA policy in the loop (random weights).
+
+    python benchmarks/eval_speed.py [--config paper] [--episodes 50] [--dtypes bf16] [--steps 100]
+        [--policies stateless,streaming] [--warm 2] [--json OUT]
+
+Each row runs ``evaluation.runner.evaluate`` on the MJX PushT backend over ``--episodes`` Diffusion
+Policy test seeds (100000...) for the full 300 env steps (random weights never succeed, so every
+episode runs to the limit: 38 policy calls of the whole batch, 8 actions executed per call), as
+``uva-eval policy`` does. Per row:
+
+* ``cold_s``: the first evaluation, compiling the policy programs and the env's chunk scan;
+* ``warm_s``: the median of ``--warm`` more evaluations (other keys), everything compiled;
+* ``policy_s`` / ``env_s``: the warm run's time inside the policy calls (host frames in -> env-unit
+  actions out) and the rest (env chunks on the device, history bookkeeping on the host).
+
+``stateless`` is ``serving.Policy.runner_policy`` (every call encodes the model's 4 history frames);
+``streaming`` is ``serving.StreamingPolicy.runner_policy`` (history moments kept: 2 new frames per
+call). The official code's eval loop is ``predict_action`` at the runner's batch once per call: the
+number to set beside ours is ``calls`` x the official policy time at that batch
+(``benchmarks/official/policy_latency.py --batches 50``), measured on the same card.
+CPU smoke run: ``--config tiny --episodes 4 --warm 1``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+for _p in (str(ROOT), str(ROOT / "benchmarks")):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
+
+from policy_latency import DTYPES, csv, host_init  # noqa: E402  (benchmarks/policy_latency.py)
+
+from uva_jax.configs_io import load_config, model_config  # noqa: E402
+from uva_jax.data.transforms import MinMaxNormalizer  # noqa: E402
+from uva_jax.envs.pusht import make_pusht  # noqa: E402
+from uva_jax.envs.samplers import states_for_seeds  # noqa: E402
+from uva_jax.evaluation.backends import MJXBackend  # noqa: E402
+from uva_jax.evaluation.runner import RunnerConfig, evaluate  # noqa: E402
+from uva_jax.models.uva import UVA  # noqa: E402
+from uva_jax.serving.policy import Policy, StreamingPolicy, enable_compilation_cache, window_from_config  # noqa: E402
+
+DP_TEST_SEED0 = 100_000
+
+
+class Timed:
+    """A runner policy that adds up the wall time spent inside its calls."""
+
+    def __init__(self, policy):
+        self.policy, self.seconds, self.calls = policy, 0.0, 0
+
+    def __call__(self, params, obs_history, key):
+        t0 = time.perf_counter()
+        out = np.asarray(self.policy(params, obs_history, key))
+        self.seconds += time.perf_counter() - t0
+        self.calls += 1
+        return out
+
+
+def run_row(backend, runner_policy, init, seeds, rc: RunnerConfig, warm: int) -> dict:
+    runs = []
+    for rep in range(1 + warm):
+        timed = Timed(runner_policy)
+        t0 = time.perf_counter()
+        res = evaluate(backend, timed, None, init, jax.random.key(rep), seeds=seeds, config=rc)
+        wall = time.perf_counter() - t0
+        runs.append({"wall_s": wall, "policy_s": timed.seconds, "calls": timed.calls, "score": res.mean_score})
+        print(f"    run {rep}: {wall:.2f} s (policy {timed.seconds:.2f} s, {timed.calls} calls)", file=sys.stderr)
+    warm_runs = runs[1:] or runs
+    mid = sorted(warm_runs, key=lambda r: r["wall_s"])[len(warm_runs) // 2]
+    return {
+        "cold_s": runs[0]["wall_s"],
+        "warm_s": mid["wall_s"],
+        "warm_all_s": [r["wall_s"] for r in warm_runs],
+        "policy_s": mid["policy_s"],
+        "env_s": mid["wall_s"] - mid["policy_s"],
+        "calls": mid["calls"],
+        "per_call_ms": 1e3 * mid["policy_s"] / max(1, mid["calls"]),
+        "mean_score": mid["score"],
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="paper", help="variant of configs/uva_pusht.py (tiny|small|paper)")
+    p.add_argument("--config-file", default=str(ROOT / "configs/uva_pusht.py"))
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--max-steps", type=int, default=300)
+    p.add_argument("--dtypes", default="bf16")
+    p.add_argument("--steps", default="100", help="action-diffusion step counts")
+    p.add_argument("--policies", default="stateless,streaming")
+    p.add_argument("--warm", type=int, default=2, help="warm evaluations after the cold one")
+    p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
+    p.add_argument("--compilation-cache", default=None)
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    if args.compilation_cache:
+        enable_compilation_cache(args.compilation_cache)
+
+    dev = jax.devices()[0]
+    kind = getattr(dev, "device_kind", "")
+    device = dev.platform if kind in ("", dev.platform) else f"{dev.platform} {kind}"
+    exp = load_config(f"{args.config_file}:{args.config}", args.set)
+    window = window_from_config(exp)
+    base = UVA(model_config(exp))
+    t0 = time.perf_counter()
+    params = host_init(base)
+    print(f"[{args.config}] params initialised in {time.perf_counter() - t0:.1f}s", file=sys.stderr)
+    cfg = base.config
+    norm = {"action": MinMaxNormalizer.from_min_max(np.zeros(cfg.act_dim), np.full(cfg.act_dim, 512.0))}
+    seeds = list(range(DP_TEST_SEED0, DP_TEST_SEED0 + args.episodes))
+    init = states_for_seeds(seeds)
+    backend = MJXBackend(make_pusht(str(exp.get("task", "pusht"))))
+    rc = RunnerConfig(
+        n_obs_steps=window["n_obs_steps"],
+        n_action_steps=window.get("n_action_steps", 8),
+        max_steps=args.max_steps,
+        n_video=0,
+        progress=False,
+    )
+    rows: list[dict] = []
+
+    def dump() -> None:
+        if args.json:
+            head = {"device": device, "jax": jax.__version__, "config": args.config, "episodes": args.episodes}
+            Path(args.json).write_text(json.dumps({**head, "rows": rows}, indent=1))
+
+    for dname in csv(args.dtypes):
+        dtype = DTYPES.get(dname, dname)
+        model = UVA(dataclasses.replace(cfg, compute_dtype=dtype, vae_dtype=dtype))
+        for steps in csv(args.steps, int):
+            pol = Policy(model, params, norm, **window, num_steps=steps)
+            for kind_ in csv(args.policies):
+                if kind_ == "stateless":
+                    rp = pol.runner_policy()
+                elif kind_ == "streaming":
+                    rp = StreamingPolicy(pol).runner_policy()
+                else:
+                    raise SystemExit(f"--policies: unknown {kind_!r} (stateless | streaming)")
+                print(f"  {args.config} {dname} {steps} steps {kind_}", file=sys.stderr)
+                r = run_row(backend, rp, init, seeds, rc, args.warm)
+                rows.append({"config": args.config, "dtype": dname, "steps": steps, "policy": kind_, **r})
+                print(f"  {rows[-1]}", file=sys.stderr)
+                dump()
+            del pol
+
+    print(f"device: {device} | jax {jax.__version__} | {args.config} | {args.episodes} episodes x {args.max_steps} steps")
+    print(f"{'dtype':<6}{'steps':>6}  {'policy':<10}{'cold s':>8}{'warm s':>8}{'policy s':>10}{'env s':>7}"
+          f"{'calls':>6}{'ms/call':>9}")
+    for r in rows:
+        print(
+            f"{r['dtype']:<6}{r['steps']:>6}  {r['policy']:<10}{r['cold_s']:>8.2f}{r['warm_s']:>8.2f}"
+            f"{r['policy_s']:>10.2f}{r['env_s']:>7.2f}{r['calls']:>6}{r['per_call_ms']:>9.1f}"
+        )
+    dump()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
