@@ -18,9 +18,11 @@ from collections.abc import Callable
 
 # coarse classes, first match wins (kernel names of cuBLAS/cuDNN/XLA-emitted fusions)
 CLASSES = (
+    # convolutions first: cuDNN's conv kernels carry "cudnn" / "xmma" / "gemm" in their names too
+    # ("sm90_xmma_fprop_implicit_gemm_..._cudnn"); "convert" (XLA fusions) is not a convolution
+    ("convolution", re.compile(r"conv(?!ert)|implicit|winograd|fprop|dgrad|wgrad", re.I)),
     ("attention", re.compile(r"flash|fmha|cudnn|sdpa|attn", re.I)),
     ("matmul", re.compile(r"gemm|nvjet|xmma|cutlass|cublas|wgmma|dot|matmul|sm90|sm80", re.I)),
-    ("convolution", re.compile(r"conv|implicit|winograd|fprop|dgrad|wgrad", re.I)),
     ("rng", re.compile(r"rng|threefry|philox|random", re.I)),
     ("reduction", re.compile(r"reduce|reduction|softmax|norm", re.I)),
     ("copy/transpose", re.compile(r"copy|transpose|memcpy|memset|concatenate|dynamic.update|slice", re.I)),

@@ -155,6 +155,33 @@ def test_streaming_equals_stateless_and_encodes_only_new_frames(setup):
         sp.push(np.zeros((32, 32, 3), np.float32))
 
 
+def test_streaming_runner_policy_equals_stateless_and_encodes_only_new_frames(setup):
+    """The runner's protocol: the history shifts by n_action_steps between calls (a reset history
+    repeats the first frame); anything else resets the stream, so actions always equal the
+    stateless runner policy's."""
+    _, _, pol = setup
+    sp = StreamingPolicy(pol)
+    run, ref = sp.runner_policy(), pol.runner_policy()
+    n = pol.n_action_steps
+    assert n == 2
+    seq = frames((9, 3, 32, 32, 3), seed=5)
+    hist = np.repeat(seq[0][:, None], 4, axis=1)
+    encoded = []
+    for c in range(4):
+        key = jax.random.fold_in(jax.random.key(3), c)
+        close(run(None, {"pixels": hist}, key), ref(None, {"pixels": hist}, key))
+        encoded.append(sp.last_encoded)
+        hist = np.concatenate([hist, seq[1 + 2 * c : 3 + 2 * c].transpose(1, 0, 2, 3, 4)], axis=1)[:, -4:]
+    # model frames {1, 3} of 4: at reset both (the same frame, two env-step indices), then one new per call
+    assert encoded == [2, 1, 1, 1]
+    other = frames((3, 4, 32, 32, 3), seed=6)  # not a shift of the last history: a new stream
+    key = jax.random.key(9)
+    close(run(None, {"pixels": other}, key), ref(None, {"pixels": other}, key))
+    assert sp.last_encoded == 2
+    with pytest.raises(ValueError, match=r"n_obs_steps = 4"):
+        run(None, {"pixels": other[:, :2]}, key)
+
+
 def test_enable_compilation_cache(tmp_path):
     old = jax.config.jax_compilation_cache_dir
     try:

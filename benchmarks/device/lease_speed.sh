@@ -4,7 +4,8 @@
 # poll (each device call must stay under 10 minutes):
 #
 #   first call:  setsid nohup bash benchmarks/device/lease_speed.sh >/tmp/l24.log 2>&1 < /dev/null &
-#   next calls:  bash benchmarks/device/lease_speed.sh --wait 540    # waits, then copies /tmp/l24 to $OUT
+#   next calls:  bash benchmarks/device/lease_speed.sh --wait 540    # waits, then returns /tmp/l24 as $OUT/l24.tgz
+#   STAGES="env50 latency_b1_cb ..." picks the stages (default: the first lease's list below)
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
@@ -25,7 +26,11 @@ if [ "${1:-}" = "--wait" ]; then  # poll: wait up to N s for the run to finish, 
   while [ $((SECONDS - t0)) -lt "$secs" ] && [ ! -f "$D/DONE" ]; do sleep 5; done
   cat "$D/progress.txt" 2>/dev/null
   tail -5 /tmp/l24.log 2>/dev/null
-  [ -n "${OUT:-}" ] && cp -r "$D"/. "$OUT"/ 2>/dev/null
+  # a device call returns only a few files: everything goes back as one archive (+ the progress)
+  if [ -n "${OUT:-}" ]; then
+    tar czf "$OUT/l24.tgz" -C "$D" . 2>/dev/null
+    cp "$D/progress.txt" "$OUT/" 2>/dev/null
+  fi
   exit 0
 fi
 mkdir -p "$D"
@@ -44,20 +49,50 @@ run() {  # run NAME SECONDS CMD...
   echo "$(date -u +%T) +$((SECONDS - T0))s done $name rc=$rc in $((SECONDS - t0)) s" >>"$D/progress.txt"
 }
 CACHE=/tmp/jcache
-run official_train 150 python benchmarks/official/train_step.py --repo .official/unified_video_action --batch 32 \
-  --json "$D/official_train_step.json"
-run ours_train 420 python benchmarks/train_step.py --configs paper --batch 32 --dtypes bfloat16 --inputs latents,frames \
-  --dispatch masked --variant model.trunk.attention=pallas --profile /tmp/prof_train --json "$D/train_step.json"
-run official_latency 200 python benchmarks/official/policy_latency.py --repo .official/unified_video_action \
-  --batches 1 50 56 --video-iters --json "$D/official_latency.json"
-run eval50 260 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 --steps 100 \
-  --policies streaming,stateless --warm 2 --compilation-cache "$CACHE" --json "$D/eval_speed.json"
-run ours_latency_bf16 300 python benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 1,56 \
-  --steps 16,100 --breakdown --no-video --compilation-cache "$CACHE" --json "$D/policy_latency_bf16.json"
-run ours_latency_fp32 200 python benchmarks/policy_latency.py --configs paper --dtypes fp32 --batches 1 \
-  --steps 16,100 --no-video --compilation-cache "$CACHE" --json "$D/policy_latency_fp32.json"
-run ours_train_xla 240 python benchmarks/train_step.py --configs paper --batch 32 --dtypes bfloat16 --inputs latents \
-  --dispatch masked --variant , --json "$D/train_step_xla.json"
-t=$(find /tmp/prof_train -name 'perfetto_trace.json.gz' -size -15M 2>/dev/null | head -1)
-[ -n "$t" ] && cp "$t" "$D/trace_train.json.gz"
+# CUDA graphs for whole loops (XLA command buffers with WHILE / CONDITIONAL): the env's MJX solver loops
+# and the diffusion loop then run without a host round trip per iteration
+CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+stage() {
+  case $1 in
+    official_train) run official_train 150 python benchmarks/official/train_step.py --repo .official/unified_video_action \
+      --batch 32 --json "$D/official_train_step.json" ;;
+    ours_train) run ours_train 420 python benchmarks/train_step.py --configs paper --batch 32 --dtypes bfloat16 \
+      --inputs latents,frames --dispatch masked --variant model.trunk.attention=pallas --profile /tmp/prof_train \
+      --json "$D/train_step.json" ;;
+    ours_train_rbg) run ours_train_rbg 300 python benchmarks/train_step.py --configs paper --batch 32 --dtypes bfloat16 \
+      --inputs latents --dispatch masked --variant model.trunk.attention=pallas,model.trunk.dropout_rng=rbg \
+      --profile /tmp/prof_train_rbg --json "$D/train_step_rbg.json" ;;
+    official_latency) run official_latency 200 python benchmarks/official/policy_latency.py \
+      --repo .official/unified_video_action --batches 1 50 56 --video-iters --json "$D/official_latency.json" ;;
+    official_latency_b1) run official_latency_b1 120 python benchmarks/official/policy_latency.py \
+      --repo .official/unified_video_action --batches 1 --video-iters --json "$D/official_latency_b1.json" ;;
+    eval50) run eval50 260 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 --steps 100 \
+      --policies streaming,stateless --warm 2 --compilation-cache "$CACHE" --json "$D/eval_speed.json" ;;
+    eval50_cb) run eval50_cb 200 env XLA_FLAGS="$CB" python benchmarks/eval_speed.py --config paper --episodes 50 \
+      --dtypes bf16 --steps 100 --policies streaming --warm 2 --json "$D/eval_speed_cb.json" ;;
+    env50) run env50 90 python benchmarks/env_throughput.py --sizes 50 --steps 30 --gym-steps 0
+      run env50_cb 90 env XLA_FLAGS="$CB" python benchmarks/env_throughput.py --sizes 50 --steps 30 --gym-steps 0 ;;
+    ours_latency_bf16) run ours_latency_bf16 300 python benchmarks/policy_latency.py --configs paper --dtypes bf16 \
+      --batches 1,56 --steps 16,100 --breakdown --no-video --compilation-cache "$CACHE" \
+      --json "$D/policy_latency_bf16.json" ;;
+    ours_latency_fp32) run ours_latency_fp32 200 python benchmarks/policy_latency.py --configs paper --dtypes fp32 \
+      --batches 1 --steps 16,100 --no-video --compilation-cache "$CACHE" --json "$D/policy_latency_fp32.json" ;;
+    latency_b1) run latency_b1 150 python benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 1 \
+      --steps 16,100 --no-video --profile /tmp/prof_pol --json "$D/policy_latency_b1.json" ;;
+    latency_b1_cb) run latency_b1_cb 150 env XLA_FLAGS="$CB" python benchmarks/policy_latency.py --configs paper \
+      --dtypes bf16 --batches 1 --steps 16,100 --no-video --profile /tmp/prof_pol_cb \
+      --json "$D/policy_latency_b1_cb.json" ;;
+    ours_train_xla) run ours_train_xla 240 python benchmarks/train_step.py --configs paper --batch 32 --dtypes bfloat16 \
+      --inputs latents --dispatch masked --variant , --json "$D/train_step_xla.json" ;;
+    *) echo "unknown stage $1" >>"$D/progress.txt" ;;
+  esac
+}
+# the first lease's order (2026-12-22); STAGES picks others
+for s in ${STAGES:-official_train ours_train official_latency eval50 ours_latency_bf16 ours_latency_fp32 ours_train_xla}; do
+  stage "$s"
+done
+for d in /tmp/prof_*; do  # one trace per profile dir (the first row's), small enough to come back
+  t=$(find "$d" -name 'perfetto_trace.json.gz' -size -15M 2>/dev/null | head -1)
+  [ -n "$t" ] && cp "$t" "$D/trace_${d#/tmp/prof_}.json.gz"
+done
 touch "$D/DONE"

@@ -27,7 +27,6 @@ import dataclasses
 import os
 import threading
 import time
-import weakref
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -40,7 +39,6 @@ from uva_jax.data.windows import history_indices, window_from_config
 from uva_jax.serving.exported import ObsLayout, _fmt_shape
 
 DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "uva_jax", "xla")
-_ENCODERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> jitted encode_frames
 
 
 def enable_compilation_cache(path: str | os.PathLike | None = None, *, min_compile_time_s: float = 1.0) -> str:
@@ -357,9 +355,6 @@ class StreamingPolicy:
         model = policy.model
         if not hasattr(model, "encode_frames"):
             raise ValueError(f"StreamingPolicy needs a UVA policy (caches VAE moments); got {type(model).__name__}")
-        if model not in _ENCODERS:  # one jitted encoder per model, shared by its streaming policies
-            _ENCODERS[model] = jax.jit(model.encode_frames)
-        self._encode = _ENCODERS[model]
 
         treedef = policy._treedef
 
@@ -367,7 +362,17 @@ class StreamingPolicy:
             obs = {"history_moments": jnp.stack(moments, axis=1), **extras}
             return policy.program(jax.tree.unflatten(treedef, leaves), obs, key)
 
+        def encode_sample(leaves, frames, cached, extras, key, order):
+            # one program per call: encode the new frames and sample (one dispatch, no host round
+            # trip between them); ``order`` places new (True, j) and cached (False, j) moments
+            params = jax.tree.unflatten(treedef, leaves)
+            new = model.encode_frames(params, frames)
+            moments = tuple(new[:, j] if is_new else cached[j] for is_new, j in order)
+            obs = {"history_moments": jnp.stack(moments, axis=1), **extras}
+            return policy.program(params, obs, key), new
+
         self._sample = jax.jit(sample)
+        self._encode_sample = jax.jit(encode_sample, static_argnums=5)
         self.reset()
 
     def reset(self) -> None:
@@ -426,13 +431,19 @@ class StreamingPolicy:
         needed = [window[i] for i in lay.history_indices]
         inputs = lay.prepare_extras(extras or {}, self._batched, self._batch)
         new = sorted(set(needed) - set(self._moments))
+        key = pol._key(key)
         if new:
-            m = self._encode(pol.params, np.stack([self._frames[i] for i in new], axis=1))
+            old = sorted(set(needed) - set(new))
+            order = tuple((True, new.index(i)) if i in new else (False, old.index(i)) for i in needed)
+            frames = np.stack([self._frames[i] for i in new], axis=1)
+            out, m = self._encode_sample(
+                pol._leaves, frames, tuple(self._moments[i] for i in old), inputs, key, order
+            )
             for j, i in enumerate(new):
                 self._moments[i] = m[:, j]
+        else:
+            out = self._sample(pol._leaves, tuple(self._moments[i] for i in needed), inputs, key)
         t1 = time.perf_counter()
-        key = pol._key(key)
-        out = self._sample(pol._leaves, tuple(self._moments[i] for i in needed), inputs, key)
         actions = np.asarray(out["actions"])
         t2 = time.perf_counter()
         for i in [i for i in self._moments if i < min(needed)]:  # indices only grow: never needed again
@@ -440,7 +451,7 @@ class StreamingPolicy:
         self.last_encoded = len(new)
         timing = {
             "infer_ms": (t2 - t0) * 1e3,
-            "encode_dispatch_ms": (t1 - t0) * 1e3,
+            "dispatch_ms": (t1 - t0) * 1e3,
             "encoded_frames": len(new),
             "batch_size": int(actions.shape[0]),
         }
