@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -154,9 +153,13 @@ def main(argv=None) -> int:
                 dump()
             del pol
 
-    print(f"device: {device} | jax {jax.__version__} | {args.config} | {args.episodes} episodes x {args.max_steps} steps")
-    print(f"{'dtype':<6}{'steps':>6}  {'policy':<10}{'cold s':>8}{'warm s':>8}{'policy s':>10}{'env s':>7}"
-          f"{'calls':>6}{'ms/call':>9}")
+    print(
+        f"device: {device} | jax {jax.__version__} | {args.config} | {args.episodes} episodes x {args.max_steps} steps"
+    )
+    print(
+        f"{'dtype':<6}{'steps':>6}  {'policy':<10}{'cold s':>8}{'warm s':>8}{'policy s':>10}{'env s':>7}"
+        f"{'calls':>6}{'ms/call':>9}"
+    )
     for r in rows:
         print(
             f"{r['dtype']:<6}{r['steps']:>6}  {r['policy']:<10}{r['cold_s']:>8.2f}{r['warm_s']:>8.2f}"

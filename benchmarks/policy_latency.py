@@ -199,9 +199,60 @@ def breakdown(model: UVA, params, b: int, steps_list: list[int], reps: int) -> l
 
 
 def _cost(fn, args) -> dict:
-    """GFLOPs of a jitted function from XLA's cost analysis of its lowered (unoptimised) HLO."""
-    flops = step_flops(fn.lower(*args))
+    """GFLOPs of a jitted function from XLA's cost analysis of its HLO lowered for the CPU (the GPU
+    backends give no cost analysis of a lowered program; the count does not depend on the platform)."""
+    try:
+        flops = step_flops(fn.trace(*args).lower(lowering_platforms=("cpu",)))
+    except Exception:  # noqa: BLE001 - an older jax without lowering_platforms
+        flops = step_flops(fn.lower(*args))
     return {"gflop": flops / 1e9 if flops is not None else float("nan")}
+
+
+def policy_floor(model: UVA, b: int, steps_list: list[int], card: str) -> dict[int, float]:
+    """Roofline floor (ms) of a whole policy call at batch ``b`` per action-step count on ``card``:
+    the VAE encode of the model's history frames, the trunk pass, the aggregation and ``steps``
+    denoiser evaluations, each at ``max(FLOPs / dense bf16 peak, its weights once / HBM bandwidth)``
+    (FLOPs from the CPU-lowered HLO of abstract inputs: nothing is run). Launch latency, host work
+    and activations are not in it, so it is a lower bound. {} for a card of unknown peak."""
+    import jax.numpy as jnp
+
+    cfg = model.config
+    params = jax.eval_shape(model.compute_params, model.abstract_params())
+    s = cfg.image_size
+    frames = jax.ShapeDtypeStruct((b, cfg.n_history, s, s, 3), jnp.uint8)
+    key = jax.random.key(0)
+    encode = jax.jit(lambda p, f, k: model._history_tokens(p, {"history_frames": f}, k))
+    hist = jax.eval_shape(encode, params, frames, key)
+
+    def trunk(p, h):
+        fut = jnp.zeros((h.shape[0], cfg.n_future) + h.shape[2:], h.dtype)
+        return model._net(p).trunk(model._trunk_inputs({}, fut, h, future_keep=False, history_real=True))
+
+    trunk_j = jax.jit(trunk)
+    z = jax.eval_shape(trunk_j, params, hist)
+    agg = jax.jit(lambda p, zz: model._net(p).action_head.agg(zz).reshape(b * cfg.n_actions, -1))
+    cond = jax.eval_shape(agg, params, z)
+
+    def one_eval(p, c):
+        net = model._net(p).action_head.net
+        x = jnp.zeros((c.shape[0], net.in_channels), jnp.float32)
+        return model._head_fn(net, c)(x, jnp.zeros((c.shape[0],), jnp.int32))
+
+    vae = params["vae"]
+    parts = [
+        (encode, (params, frames, key), {"encoder": vae["encoder"], "quant_conv": vae["quant_conv"]}, cfg.vae_dtype),
+        (trunk_j, (params, hist), params["trunk"], cfg.compute_dtype),
+        (agg, (params, z), params["action_head"]["agg"], cfg.compute_dtype),
+    ]
+    fixed = 0.0
+    for fn, args, tree, dt in parts:
+        f = roofline_ms(_cost(fn, args)["gflop"] * 1e9, _nbytes(tree, dt), card)
+        if f is None:
+            return {}
+        fixed += f
+    head_gflop = _cost(jax.jit(one_eval), (params, cond))["gflop"]
+    head_bytes = _nbytes(params["action_head"]["net"], cfg.compute_dtype)
+    return {n: fixed + roofline_ms(n * head_gflop * 1e9, head_bytes, card) for n in steps_list}
 
 
 def _nbytes(tree, dtype) -> int:
@@ -275,6 +326,19 @@ def main(argv=None) -> int:
             Path(args.json).write_text(json.dumps({**head, "rows": rows}, indent=1))
 
     profiled = False
+    floor_card = args.floor_card or (kind if peak_flops(dev) else "H100")
+    floor_cache: dict = {}
+
+    def floors(model: UVA, b: int) -> dict[int, float]:
+        k = (id(model), b)
+        if k not in floor_cache:
+            try:
+                floor_cache[k] = policy_floor(model, b, csv(args.steps, int), floor_card)
+            except Exception as e:  # noqa: BLE001 - a floor is extra: never lose the timing row
+                print(f"  (no roofline floor at B={b}: {type(e).__name__}: {e})", file=sys.stderr)
+                floor_cache[k] = {}
+        return floor_cache[k]
+
     overrides = [[kv for kv in v.split(",") if kv] for v in (args.variant or [""])]
     runs = [(c, o) for c in csv(args.configs) for o in overrides]
     params, params_shapes = None, None
@@ -303,11 +367,16 @@ def main(argv=None) -> int:
                     s = cfg.image_size
                     obs = {"pixels": rng.integers(0, 256, (b, pol.layout.n_obs_steps, s, s, 3), dtype=np.uint8)}
                     r = time_policy(pol, obs, args.reps, args.warmup)
+                    floor = floors(model, b).get(steps)
+                    if floor is not None:
+                        r = {**r, "floor_ms": floor, "floor_card": floor_card}
                     policy_row = {**common, "what": "policy", "batch": b, "steps": steps, **r}
                     rows.append(policy_row)
                     print(f"  {rows[-1]}", file=sys.stderr)
                     if not args.no_streaming:
                         r = time_streaming(pol, b, n_action_steps, args.reps, args.warmup)
+                        if floor is not None:  # the same floor (the VAE at full history: an upper floor)
+                            r = {**r, "floor_ms": floor, "floor_card": floor_card}
                         rows.append({**common, "what": "streaming", "batch": b, "steps": steps, **r})
                         print(f"  {rows[-1]}", file=sys.stderr)
                     if args.profile and not profiled and b == 1:
@@ -321,7 +390,7 @@ def main(argv=None) -> int:
                 del pol
             if args.breakdown:
                 parts = breakdown(model, params, 1, csv(args.steps, int), args.reps)
-                add_floors(parts, args.floor_card or (kind if peak_flops(dev) else "H100"))
+                add_floors(parts, floor_card)
                 for r in parts:
                     rows.append({**common, "what": "part:" + r.pop("part"), "batch": 1, "steps": "", **r})
                     print(f"  {rows[-1]}", file=sys.stderr)
@@ -348,14 +417,19 @@ def main(argv=None) -> int:
     if xla_flags:
         print(f"XLA_FLAGS: {xla_flags}")
     head = f"{'config':<7}{'dtype':<6}{'what':<19}{'B':>4}{'steps':>7}{'iters':>6}"
-    print(head + f"{'median ms':>11}{'p90 ms':>9}{'min ms':>9}{'compile s':>11}{'new fr':>7}  overrides")
+    print(
+        head + f"{'median ms':>11}{'p90 ms':>9}{'min ms':>9}{'floor ms':>10}{'compile s':>11}{'new fr':>7}  overrides"
+    )
     for r in rows:
+        fl = f"{r['floor_ms']:.3f}" if "floor_ms" in r else ""
         print(
             f"{r['config']:<7}{r['dtype']:<6}{r['what']:<19}{r['batch']:>4}{r['steps']!s:>7}{r.get('iters', ''):>6}"
-            f"{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['min_ms']:>9.2f}{r.get('compile_s', 0.0):>11.1f}"
+            f"{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['min_ms']:>9.2f}{fl:>10}{r.get('compile_s', 0.0):>11.1f}"
             f"{r.get('encoded_frames', ''):>7}  {r.get('overrides', '-')}"
         )
-    parts = [r for r in rows if "floor_ms" in r]
+    if any("floor_ms" in r and not r["what"].startswith("part:") for r in rows):
+        print(f"floor ms: roofline of the whole call on {floor_card} (dense bf16 peak / HBM; no launch latency)")
+    parts = [r for r in rows if "floor_ms" in r and r["what"].startswith("part:")]
     if parts:
         print(f"\nroofline floors of the B=1 parts on {parts[0]['floor_card']} (not launch latency, not activations):")
         print(f"{'config':<7}{'dtype':<6}{'part':<19}{'GFLOP':>9}{'weights MiB':>13}{'floor ms':>10}{'measured':>10}")

@@ -77,6 +77,7 @@ def trunk(size: str = "mar_base", **kw) -> mlc.ConfigDict:
         proj_dropout=0.1,
         remat=False,
         attention="auto",
+        dropout_rng="threefry",  # threefry | rbg (faster dropout masks on GPUs; other random bits)
     )
     d.update(kw)
     return mlc.ConfigDict(d)

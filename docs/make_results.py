@@ -491,6 +491,93 @@ def headline_summary(results: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
+# overrides that change the official training semantics (attention-probability dropout 0.1 inside the
+# attention, dropout 0.1 on projections): rows with them are not speed-ups of the official step
+NOT_OFFICIAL_SEMANTICS = ("attn_dropout=0", "proj_dropout=0", "attention=cudnn")
+
+
+def _rows(path: Path) -> list[dict[str, Any]]:
+    d = _load(path)
+    return list(d.get("rows", [])) if isinstance(d, dict) else []
+
+
+def speed_figures(folder: Path) -> dict[str, dict[str, Any]]:
+    """Issue 24's figures of one speed run folder (``speed_run.json`` beside the JSON that
+    ``benchmarks/device/lease_speed.sh`` writes): ratios = official time / ours, both timed in that
+    folder's run on one card. Each figure carries what it came from (``detail``)."""
+    out: dict[str, dict[str, Any]] = {}
+    off_train = _load(folder / "official_train_step.json")
+    if off_train and "step_ms" in off_train:
+        off_ms = float(off_train["step_ms"]["median"])
+        for inputs in ("latents", "frames"):
+            best = None
+            for f in sorted(folder.glob("train_step*.json")):
+                for r in _rows(f):
+                    ov = ",".join(r.get("overrides") or [])
+                    if (
+                        r.get("config") == "paper"
+                        and r.get("inputs") == inputs
+                        and int(r.get("batch", 0)) == 32
+                        and "step_ms" in r
+                        and not any(x in ov for x in NOT_OFFICIAL_SEMANTICS)
+                        and (best is None or r["step_ms"] < best["step_ms"])
+                    ):
+                        best = r
+            if best is not None:
+                out[f"train_step_speedup_{inputs}"] = {
+                    "value": round(off_ms / best["step_ms"], 2),
+                    "detail": f"official {off_ms:.1f} ms / ours {best['step_ms']:.1f} ms "
+                    f"({','.join(best.get('overrides') or []) or 'defaults'}), B=32",
+                }
+    off_lat: dict[int, float] = {}
+    for f in sorted(folder.glob("official_latency*.json")):
+        d = _load(f) or {}
+        for r in d.get("results", []):
+            if r.get("what") == "predict_action" and r.get("batch") == 1:
+                off_lat[int(r["act_steps"])] = float(r["ms"]["median"])
+    for steps, ms in sorted(off_lat.items()):
+        ours = [
+            r
+            for f in sorted(folder.glob("policy_latency*.json"))
+            for r in _rows(f)
+            if r.get("config") == "paper" and r.get("what") == "policy" and r.get("batch") == 1
+            and int(r.get("steps", 0)) == steps and r.get("overrides", "-") == "-"
+        ]  # fmt: skip
+        if ours:
+            best = min(ours, key=lambda r: r["median_ms"])
+            out[f"policy_speedup_{steps}"] = {
+                "value": round(ms / best["median_ms"], 2),
+                "detail": f"official predict_action {ms:.1f} ms / ours {best['median_ms']:.2f} ms "
+                f"({best['dtype']}), B=1",
+            }
+    evals = [
+        r
+        for f in sorted(folder.glob("eval_speed*.json"))
+        if (_load(f) or {}).get("episodes") == 50 and (_load(f) or {}).get("config") == "paper"
+        for r in _rows(f)
+    ]
+    if evals:
+        best = min(evals, key=lambda r: r["warm_s"])
+        out["eval50_warm_s"] = {
+            "value": round(float(best["warm_s"]), 2),
+            "detail": f"{best['policy']} policy ({best['dtype']}, {best['steps']} action steps): policy "
+            f"{best['policy_s']:.2f} s + env {best['env_s']:.2f} s, compile + first run {best['cold_s']:.1f} s",
+        }
+    return out
+
+
+def speed_summary(results: Path) -> dict[str, dict[str, Any]]:
+    """:func:`speed_figures` of every speed run under ``results`` with its card, date and command; a
+    later run (date, then folder name) replaces an earlier one's figure of the same name."""
+    out: dict[str, dict[str, Any]] = {}
+    runs = [(p.parent, d) for p in sorted(results.rglob("speed_run.json")) if (d := _load(p))]
+    for folder, info in sorted(runs, key=lambda x: (x[1].get("date", ""), str(x[0]))):
+        base = {"card": info.get("card", "?"), "date": info.get("date", "?"), "command": info.get("command", "?")}
+        for name, fig in speed_figures(folder).items():
+            out[name] = {**fig, **base, "run": folder.name}
+    return out
+
+
 def curves(results: Path) -> dict[str, list[tuple[int, float]]]:
     """Score vs samples seen of every lease variant: the in-training evaluations, then the final one."""
     out: dict[str, list[tuple[int, float]]] = {}
@@ -564,7 +651,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="a hold-still score drawn as a line on --curves (repeatable, e.g. PushT=0.076)")  # fmt: skip
     a = p.parse_args(argv)
     if a.summary:
-        summ = headline_summary(Path(a.results))
+        summ = {**headline_summary(Path(a.results)), **speed_summary(Path(a.results))}
         Path(a.summary).write_text(json.dumps(summ, indent=1, sort_keys=True) + "\n")
         print(f"wrote {a.summary}: {len(summ)} headline figure(s)")
     if a.curves:

@@ -175,3 +175,51 @@ def test_paired_differences_on_the_same_seeds(tmp_path):
     assert "| pusht_m | UVA − hold still | +0.200 [" in md and "| 4 | 4 / 0 |" in md
     assert "| pusht_m | DP-C − hold still | -0.050 [" in md and "| 4 | 0 / 2 |" in md
     assert "| pusht_m | UVA − DP-C | +0.250 [" in md and "UVA-action" not in md
+
+
+def test_speed_summary_ratios_from_the_same_run_and_later_runs_replace(tmp_path):
+    """Issue 24's figures: official / ours from one run folder; rows that drop the official
+    dropout semantics never count; a later run's figure replaces an earlier one's."""
+    mr = _mod()
+
+    def run(name, date, off_step, ours_rows, off_b1, pol_rows, eval_rows):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "speed_run.json").write_text(json.dumps({"card": "H100", "date": date, "command": f"cmd {name}"}))
+        (d / "official_train_step.json").write_text(json.dumps({"step_ms": {"median": off_step}}))
+        (d / "train_step.json").write_text(json.dumps({"rows": ours_rows}))
+        res = [{"what": "predict_action", "batch": 1, "act_steps": s, "ms": {"median": ms}} for s, ms in off_b1.items()]
+        res.append({"what": "predict_action", "batch": 56, "act_steps": 16, "ms": {"median": 1.0}})
+        (d / "official_latency.json").write_text(json.dumps({"results": res}))
+        (d / "policy_latency_bf16.json").write_text(json.dumps({"rows": pol_rows}))
+        (d / "eval_speed.json").write_text(json.dumps({"config": "paper", "episodes": 50, "rows": eval_rows}))
+
+    def tr(inputs, ms, ov=()):
+        return {"config": "paper", "inputs": inputs, "batch": 32, "step_ms": ms, "overrides": list(ov)}
+
+    def pol(steps, ms, b=1, ov="-"):
+        return {"config": "paper", "what": "policy", "batch": b, "steps": steps, "median_ms": ms, "dtype": "bf16",
+                "overrides": ov}  # fmt: skip
+
+    ev = {"policy": "streaming", "dtype": "bf16", "steps": 100, "policy_s": 3.0, "env_s": 1.0, "cold_s": 50.0}
+    run(
+        "a",
+        "2026-01-01",
+        600.0,
+        [tr("latents", 300.0), tr("latents", 100.0, ["model.trunk.attn_dropout=0.0"]), tr("frames", 400.0)],
+        {16: 90.0, 100: 400.0},
+        [pol(16, 9.0), pol(100, 20.0), pol(16, 1.0, b=56), pol(16, 0.5, ov="x=1")],
+        [{**ev, "warm_s": 4.0}, {**ev, "warm_s": 6.0}],
+    )
+    s = mr.speed_summary(tmp_path)
+    assert s["train_step_speedup_latents"]["value"] == 2.0  # the attn_dropout=0 row is not counted
+    assert s["train_step_speedup_frames"]["value"] == 1.5
+    assert s["policy_speedup_16"]["value"] == 10.0 and s["policy_speedup_100"]["value"] == 20.0
+    assert s["eval50_warm_s"]["value"] == 4.0
+    assert {s[k]["card"] for k in s} == {"H100"} and s["eval50_warm_s"]["command"] == "cmd a"
+    run("b", "2026-01-02", 700.0, [tr("latents", 200.0)], {16: 80.0}, [pol(16, 8.0)], [{**ev, "warm_s": 5.0}])
+    s = mr.speed_summary(tmp_path)
+    assert s["train_step_speedup_latents"]["value"] == 3.5 and s["train_step_speedup_latents"]["run"] == "b"
+    assert s["train_step_speedup_frames"]["run"] == "a"  # run b has no frames row
+    assert s["policy_speedup_16"]["value"] == 10.0 and s["policy_speedup_100"]["run"] == "a"
+    assert s["eval50_warm_s"]["value"] == 5.0

@@ -436,9 +436,7 @@ class StreamingPolicy:
             old = sorted(set(needed) - set(new))
             order = tuple((True, new.index(i)) if i in new else (False, old.index(i)) for i in needed)
             frames = np.stack([self._frames[i] for i in new], axis=1)
-            out, m = self._encode_sample(
-                pol._leaves, frames, tuple(self._moments[i] for i in old), inputs, key, order
-            )
+            out, m = self._encode_sample(pol._leaves, frames, tuple(self._moments[i] for i in old), inputs, key, order)
             for j, i in enumerate(new):
                 self._moments[i] = m[:, j]
         else:
