@@ -18,10 +18,10 @@ from collections.abc import Callable
 
 # coarse classes, first match wins (kernel names of cuBLAS/cuDNN/XLA-emitted fusions)
 CLASSES = (
-    # convolutions first: cuDNN's conv kernels carry "cudnn" / "xmma" / "gemm" in their names too
-    # ("sm90_xmma_fprop_implicit_gemm_..._cudnn"); "convert" (XLA fusions) is not a convolution
+    # attention by its own words only: cuDNN's convolution kernels carry "cudnn" / "xmma" / "gemm"
+    # too ("sm90_xmma_fprop_implicit_gemm_..._cudnn"); "convert" (XLA fusions) is not a convolution
+    ("attention", re.compile(r"flash|fmha|sdpa|attn", re.I)),
     ("convolution", re.compile(r"conv(?!ert)|implicit|winograd|fprop|dgrad|wgrad", re.I)),
-    ("attention", re.compile(r"flash|fmha|cudnn|sdpa|attn", re.I)),
     ("matmul", re.compile(r"gemm|nvjet|xmma|cutlass|cublas|wgmma|dot|matmul|sm90|sm80", re.I)),
     ("rng", re.compile(r"rng|threefry|philox|random", re.I)),
     ("reduction", re.compile(r"reduce|reduction|softmax|norm", re.I)),
