@@ -49,6 +49,9 @@ class PushTConfig:
     pixels: bool = True  # render the 96x96 image observation
     render: RenderOptions = RenderOptions()
     max_steps: int = geo.MAX_EPISODE_STEPS
+    # quasistatic (the T at rest before every sub-step) | pymunk (Chipmunk's sub-step order, the T's
+    # velocity carried across sub-steps and env steps; see pusht_physics)
+    dynamics: str = "quasistatic"
 
 
 class PushTEnv(Env):
@@ -71,7 +74,9 @@ class PushTEnv(Env):
         goal = jnp.asarray(geo.GOAL_POSE if goal_pose is None else goal_pose, jnp.float32)
         agent = state5[:2]
         block = jnp.concatenate([geo.legacy_origin(state5[2:4], state5[4]), state5[4:5]])
-        ps = PushTPhysics(phys.make_data(block, agent), agent, jnp.zeros(2, jnp.float32), goal)
+        dyn = self.config.dynamics
+        data = phys.settle(phys.make_data(block, agent, dyn), dyn)  # gym-pusht's reset step
+        ps = PushTPhysics(data, agent, jnp.zeros(2, jnp.float32), goal)
         cov = coverage(block, goal)
         info = {
             "coverage": cov,
@@ -83,7 +88,9 @@ class PushTEnv(Env):
 
     def step(self, state: State, action: Array) -> State:
         ps: PushTPhysics = state.pipeline_state
-        data, p, v = phys.physics_step(ps.data, ps.agent_pos, ps.agent_vel, jnp.asarray(action, jnp.float32))
+        data, p, v = phys.physics_step(
+            ps.data, ps.agent_pos, ps.agent_vel, jnp.asarray(action, jnp.float32), self.config.dynamics
+        )
         ps = ps.replace(data=data, agent_pos=p, agent_vel=v)
         block = phys.block_pose_px(data)
         cov = coverage(block, ps.goal_pose)

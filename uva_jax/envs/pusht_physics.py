@@ -6,7 +6,18 @@
   every sub-step from the benchmark's PD law (k_p 100, k_v 20), so the contact solver sees its
   velocity; it collides with the T but not with the walls (pymunk kinematic bodies ignore static
   shapes).
-- Quasi-static T: its velocity is zeroed before every sub-step (pymunk ``space.damping = 0``).
+- Two dynamics (``DYNAMICS``):
+  - ``"quasistatic"`` (the default): the T's velocity is zeroed before every sub-step and MuJoCo
+    integrates it after the solve; ``solref = (0.02, 1)``, ``solimp = (0.9, 0.95, 1 px)``.
+  - ``"pymunk"`` (``PushTConfig(dynamics="pymunk")``): Chipmunk's sub-step order. Each sub-step
+    first moves the T with the velocity that the previous sub-step's contact solve left
+    (``qvel[2:5]``, carried across env steps too, as pymunk does; no observation shows it), then
+    finds contacts and solves them from rest (``space.damping = 0`` zeroes the T's velocity before
+    the solve), keeping the solved velocity for the next sub-step. The contacts are set so that the
+    solve removes the approaching velocity and corrects ~6 % of a penetration per sub-step, which
+    is Chipmunk's collision bias (``(1 - 0.1)^60`` per second): ``solref = (-607, -107)`` (direct
+    stiffness / damping), ``solimp = (0.99, 0.99, 1 px)``. Fitted on gym-pusht transitions
+    (``benchmarks/pusht_onestep.py``; docs/RESULTS.md "One-step contact dynamics").
 - Walls are planes at the segments' inner faces (7 and 504 px); they only touch the T.
 
 Internally metres (1 m = 1000 px, keeping MuJoCo's solver tolerances in their intended range);
@@ -27,6 +38,12 @@ from uva_jax.envs.mjx_quiet import mjx
 Array = jax.Array
 PX = 1e-3  # metres per pixel
 
+DYNAMICS = ("pymunk", "quasistatic")
+CONTACT = {  # (solref, solimp) of every geom per dynamics
+    "pymunk": ("-607 -107", "0.99 0.99 0.001 0.5 2"),
+    "quasistatic": ("0.02 1", "0.9 0.95 0.001 0.5 2"),
+}
+
 PUSHT_XML = f"""
 <mujoco model="pusht">
   <compiler angle="radian" autolimits="true"/>
@@ -35,7 +52,7 @@ PUSHT_XML = f"""
     <flag eulerdamp="disable"/>
   </option>
   <default>
-    <geom condim="1" solref="0.02 1" solimp="0.9 0.95 0.001 0.5 2"/>
+    <geom condim="1" solref="{{solref}}" solimp="{{solimp}}"/>
   </default>
   <worldbody>
     <geom name="wall_left" type="plane" pos="0.007 0.2555 0" zaxis="1 0 0" size="0.3 0.3 0.01"
@@ -65,29 +82,73 @@ PUSHT_XML = f"""
 """
 
 
-@functools.lru_cache(maxsize=1)
-def pusht_model() -> tuple[mujoco.MjModel, mjx.Model]:
+def _check(dynamics: str) -> None:
+    if dynamics not in DYNAMICS:
+        raise ValueError(f"PushT dynamics {dynamics!r}: expected one of {DYNAMICS}")
+
+
+def pusht_xml(dynamics: str = "quasistatic") -> str:
+    _check(dynamics)
+    solref, solimp = CONTACT[dynamics]
+    return PUSHT_XML.replace("{solref}", solref).replace("{solimp}", solimp)
+
+
+@functools.lru_cache(maxsize=4)
+def pusht_model(dynamics: str = "quasistatic") -> tuple[mujoco.MjModel, mjx.Model]:
     """The C model and its MJX device copy (cached, built on first use)."""
-    m = mujoco.MjModel.from_xml_string(PUSHT_XML)
+    m = mujoco.MjModel.from_xml_string(pusht_xml(dynamics))
     with jax.ensure_compile_time_eval():  # concrete device arrays even if first called under jit
         return m, mjx.put_model(m)
 
 
-def make_data(block_pose_px: Array, agent_pos_px: Array) -> mjx.Data:
-    _, mx = pusht_model()
+def make_data(block_pose_px: Array, agent_pos_px: Array, dynamics: str = "quasistatic") -> mjx.Data:
+    """Physics data with the agent and the T at these poses, both at rest."""
+    _, mx = pusht_model(dynamics)
     d = mjx.make_data(mx)
     qpos = jnp.concatenate([agent_pos_px * PX, block_pose_px[:2] * PX, block_pose_px[2:3]])
     return d.replace(qpos=qpos.astype(jnp.float32), qvel=jnp.zeros_like(d.qvel))
 
 
-def physics_step(data: mjx.Data, agent_pos: Array, agent_vel: Array, target: Array) -> tuple[mjx.Data, Array, Array]:
+def _solve(mx: mjx.Model, d: mjx.Data, agent_pos: Array, agent_vel: Array) -> mjx.Data:
+    """Contacts at the current poses, solved from a T at rest; the solved T velocity goes to qvel."""
+    qvel = jnp.concatenate([agent_vel * PX, jnp.zeros((3,), d.qvel.dtype)])
+    d = mjx.forward(mx, d.replace(qpos=d.qpos.at[0:2].set(agent_pos * PX), qvel=qvel))
+    return d.replace(qvel=d.qvel.at[2:5].set(d.qacc[2:5] * geo.SIM_DT))
+
+
+def settle(data: mjx.Data, dynamics: str = "quasistatic") -> mjx.Data:
+    """gym-pusht's reset takes one physics step after placing the bodies (agent at rest): nothing
+    moves yet, but an overlapping T leaves it with a velocity, which moves it in the first env step.
+    ``"quasistatic"`` keeps no velocity: the data unchanged."""
+    _check(dynamics)
+    if dynamics != "pymunk":
+        return data
+    _, mx = pusht_model(dynamics)
+    agent = data.qpos[0:2] / PX
+    return _solve(mx, data, agent, jnp.zeros(2, data.qpos.dtype))
+
+
+def physics_step(
+    data: mjx.Data, agent_pos: Array, agent_vel: Array, target: Array, dynamics: str = "quasistatic"
+) -> tuple[mjx.Data, Array, Array]:
     """One 10 Hz env step = 10 sub-steps of the benchmark's PD-driven kinematic agent.
 
     Positions in px, velocities in px/s, ``target`` the absolute action in px. Returns the new
-    physics data (T pose in ``qpos[2:5]``, metres/radians) and the agent's position/velocity."""
-    _, mx = pusht_model()
+    physics data (T pose in ``qpos[2:5]``, metres/radians; its carried velocity in ``qvel[2:5]``
+    for ``"pymunk"``) and the agent's position/velocity."""
+    _check(dynamics)
+    _, mx = pusht_model(dynamics)
 
-    def sub(_, carry):
+    def sub_pymunk(_, carry):
+        d, p, v = carry
+        v = v + (geo.K_P * (target - p) - geo.K_V * v) * geo.SIM_DT
+        # Chipmunk: integrate positions (agent and T) with the velocities of the last solve, then
+        # collide and solve the contacts from a T at rest
+        p = p + v * geo.SIM_DT
+        d = d.replace(qpos=d.qpos.at[2:5].add(d.qvel[2:5] * geo.SIM_DT))
+        return _solve(mx, d, p, v), p, v
+
+    def sub_quasistatic(_, carry):
         d, p, v = carry
         v = v + (geo.K_P * (target - p) - geo.K_V * v) * geo.SIM_DT
         # pymunk integrates positions before resolving contacts: put the agent where it ends this
@@ -98,6 +159,7 @@ def physics_step(data: mjx.Data, agent_pos: Array, agent_vel: Array, target: Arr
         d = mjx.step(mx, d.replace(qpos=qpos, qvel=qvel))
         return d.replace(qpos=d.qpos.at[0:2].set(p * PX)), p, v
 
+    sub = sub_pymunk if dynamics == "pymunk" else sub_quasistatic
     return jax.lax.fori_loop(0, geo.SUBSTEPS, sub, (data, agent_pos, agent_vel))
 
 

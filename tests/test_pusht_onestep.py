@@ -1,0 +1,78 @@
+"""MJX PushT one-step contact dynamics against committed gym-pusht (pymunk) transitions
+(tests/data/pymunk_transitions_small.npz, written by data_pipelines.pymunk_transitions)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from data_pipelines import pymunk_transitions as pt
+from uva_jax.envs import pusht_physics as phys
+from uva_jax.envs.pusht import PushTConfig, PushTEnv
+from uva_jax.evaluation.onestep import onestep_errors
+
+SMALL = ROOT / "tests" / "data" / "pymunk_transitions_small.npz"
+
+
+@pytest.fixture(scope="module")
+def data():
+    return pt.load(SMALL)
+
+
+def test_committed_transitions_regenerate_exactly(data):
+    """The script in the repo writes the committed set (--per-family 4 --steps 16 --seed 7)."""
+    assert [str(n) for n in data["family_names"]] == list(pt.FAMILIES)
+    assert len(data["t"]) == 4 * 16 * len(pt.FAMILIES) and (data["contacts"] > 0).mean() > 0.5
+    fresh = pt.generate(4, 16, seed=7, progress=False)
+    for k in pt.FIELDS:
+        np.testing.assert_allclose(fresh[k], data[k], atol=1e-6, err_msg=k)
+
+
+def test_load_names_a_bad_file(tmp_path):
+    bad = tmp_path / "x.npz"
+    np.savez(bad, t=np.zeros(3))
+    with pytest.raises(ValueError, match=r"x.npz: not a pymunk transition file \(missing fields"):
+        pt.load(bad)
+
+
+def test_pymunk_dynamics_one_step_errors_at_pymunks_floor(data):
+    """From the observation-level state (the T at rest), over the contact steps: the carried-velocity
+    dynamics is at pymunk's own floor (a fresh pymunk space in that state) and far below the
+    quasi-static one; it resolves overlaps at pymunk's rate (figures of 2026-12-22, CPU)."""
+    new = onestep_errors(data, dynamics="pymunk")
+    old = onestep_errors(data, dynamics="quasistatic")
+    assert new["all"]["floor_pos_px"]["median"] < 0.2  # the data: pymunk's floor
+    assert new["all"]["pos_px"]["median"] < 0.2  # measured 0.15
+    assert new["all"]["pos_px"]["median"] < 0.25 * old["all"]["pos_px"]["median"]  # 1.46 quasi-static
+    for fam in ("sweep_dp", "sweep_gym", "exit_return"):
+        assert new[fam]["pos_px"]["median"] < 0.3, fam  # 0.08 / 0.15 / 0.22
+        assert new[fam]["pos_px"]["p90"] < 2.5, fam
+    push = new["overlap"]["first_push_px"]
+    assert abs(push["ours"]["median"] / push["pymunk"]["median"] - 1) < 0.15  # 14.6 vs 14.2 px (old: 31.0)
+    assert new["wall_jam"]["depth_abs_diff_px"]["median"] < 0.1
+
+
+def test_pymunk_dynamics_carries_the_T_velocity_across_env_steps():
+    """A T that enters a step moving, with nothing touching it, moves one sub-step (pymunk: positions
+    integrate with the last solve's velocity, then damping 0 zeroes it); the quasi-static T does
+    not. An env step with contact leaves that velocity in the env state."""
+    block, agent = jnp.array([256.0, 300.0, 0.3]), jnp.array([60.0, 60.0])
+    moved = {}
+    for dyn in phys.DYNAMICS:
+        d = phys.make_data(block, agent, dyn)
+        d = d.replace(qvel=d.qvel.at[2].set(100.0 * phys.PX))  # 100 px/s along x
+        d, _, _ = phys.physics_step(d, agent, jnp.zeros(2), agent, dyn)
+        moved[dyn] = float(phys.block_pose_px(d)[0] - block[0])
+        assert float(jnp.abs(d.qvel[2:5]).max()) < 1e-6  # no contact: the velocity is gone after the step
+    np.testing.assert_allclose(moved["pymunk"], 100.0 * phys.geo.SIM_DT, rtol=1e-4)
+    assert abs(moved["quasistatic"]) < 1e-4
+    env = PushTEnv(PushTConfig(pixels=False, dynamics="pymunk"))
+    st = env.reset_to_state(jnp.array([256.0, 420.0, 256.0, 300.0, 0.0]))
+    st = jax.jit(env.step)(st, jnp.array([256.0, 250.0]))  # push up into the T's stem
+    assert float(jnp.abs(st.pipeline_state.data.qvel[2:4]).max()) > 1e-3
+
+
+def test_unknown_dynamics_is_named():
+    with pytest.raises(ValueError, match=r"PushT dynamics 'soft': expected one of \('pymunk', 'quasistatic'\)"):
+        phys.physics_step(phys.make_data(jnp.zeros(3), jnp.zeros(2)), jnp.zeros(2), jnp.zeros(2), jnp.zeros(2), "soft")
