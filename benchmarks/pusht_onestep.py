@@ -24,7 +24,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from data_pipelines import pymunk_transitions as pt  # noqa: E402
-from uva_jax.evaluation.onestep import onestep_errors  # noqa: E402
+from uva_jax.evaluation.onestep import onestep_errors, open_loop_errors  # noqa: E402
 
 
 def report(dyn: str, res: dict) -> None:
@@ -89,8 +89,12 @@ def main(argv=None) -> int:
     out = {"source": src, "device": dev.platform, "dynamics": {}}
     for dyn in [x for x in a.dynamics.split(",") if x]:
         res = onestep_errors(d, dynamics=dyn)
-        out["dynamics"][dyn] = res
         report(dyn, res)
+        ol = open_loop_errors(d, dynamics=dyn)
+        print(f"[{dyn}] open loop from each episode's first state: T position error px, median / p90")
+        for name, r in ol.items():
+            print(f"{name:<12}" + "".join(f"{k:>5} {q['median']:6.2f} / {q['p90']:6.1f}" for k, q in r.items()))
+        out["dynamics"][dyn] = {"one_step": res, "open_loop": ol}
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
     return 0

@@ -128,3 +128,40 @@ def onestep_errors(
             }
         out[name] = r
     return out
+
+
+def open_loop_errors(
+    d: dict[str, np.ndarray], dynamics: str = "pymunk", checks: tuple[int, ...] = (5, 10, 20, 40)
+) -> dict[str, dict[str, Any]]:
+    """Each scripted episode of the transitions replayed open loop from its first state: T position
+    error (px) after ``checks`` env steps, per family. Contact-rich pushing is chaotic, so this
+    distance grows with any one-step error; reported beside the one-step figures."""
+    key = d["family"].astype(np.int64) * 1_000_000 + d["episode"]
+    eps = np.unique(key)
+    rows = [np.where(key == e)[0] for e in eps]
+    n_t = min(len(r) for r in rows)
+    first = np.array([r[np.argmin(d["t"][r])] for r in rows])
+    acts = np.stack([d["action"][r][np.argsort(d["t"][r])][:n_t] for r in rows])
+    truth = np.stack([d["next_block"][r][np.argsort(d["t"][r])][:n_t] for r in rows])
+
+    @jax.jit
+    def run(ap, b, a):
+        def one(ap, b, a):
+            def body(c, act):
+                data, p, v = phys.physics_step(*c, act, dynamics)
+                return (data, p, v), phys.block_pose_px(data)
+
+            return jax.lax.scan(body, (phys.make_data(b, ap, dynamics), ap, jnp.zeros(2)), a)[1]
+
+        return jax.vmap(one)(ap, b, a)
+
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    poses = np.asarray(run(f32(d["agent_pos"][first]), f32(d["block"][first]), f32(acts))).astype(np.float64)
+    err = np.linalg.norm(poses[..., :2] - truth[..., :2], axis=-1)
+    fam = d["family"][first]
+    out = {}
+    for i, name in enumerate(str(n) for n in d["family_names"]):
+        m = fam == i
+        out[name] = {f"@{k}": _q(err[m, k - 1]) for k in checks if k <= n_t}
+    out["all"] = {f"@{k}": _q(err[:, k - 1]) for k in checks if k <= n_t}
+    return out
