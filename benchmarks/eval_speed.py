@@ -38,7 +38,7 @@ for _p in (str(ROOT), str(ROOT / "benchmarks")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
-from policy_latency import DTYPES, csv, host_init  # noqa: E402  (benchmarks/policy_latency.py)
+from policy_latency import DTYPES, csv, device_label, host_init  # noqa: E402  (benchmarks/policy_latency.py)
 
 from uva_jax.configs_io import load_config, model_config  # noqa: E402
 from uva_jax.data.transforms import MinMaxNormalizer  # noqa: E402
@@ -106,9 +106,7 @@ def main(argv=None) -> int:
     if args.compilation_cache:
         enable_compilation_cache(args.compilation_cache)
 
-    dev = jax.devices()[0]
-    kind = getattr(dev, "device_kind", "")
-    device = dev.platform if kind in ("", dev.platform) else f"{dev.platform} {kind}"
+    device, _ = device_label()
     exp = load_config(f"{args.config_file}:{args.config}", args.set)
     window = window_from_config(exp)
     base = UVA(model_config(exp))

@@ -78,6 +78,13 @@ def host_init(model: UVA, seed: int = 0):
     return jax.device_put(host, jax.devices()[0])
 
 
+def device_label() -> tuple[str, str]:
+    """(label, device kind) of the first local device, e.g. ("gpu NVIDIA H100 80GB HBM3", kind)."""
+    dev = jax.devices()[0]
+    kind = getattr(dev, "device_kind", "")
+    return (dev.platform if kind in ("", dev.platform) else f"{dev.platform} {kind}"), kind
+
+
 def time_policy(pol: Policy, obs: dict, reps: int, warmup: int) -> dict:
     first = pol.infer(obs, key=0)["timing"]
     for i in range(warmup):
@@ -314,8 +321,7 @@ def main(argv=None) -> int:
     if args.compilation_cache:
         enable_compilation_cache(args.compilation_cache)
     dev = jax.devices()[0]
-    kind = getattr(dev, "device_kind", "")
-    device = dev.platform if kind in ("", dev.platform) else f"{dev.platform} {kind}"
+    device, kind = device_label()
     rows: list[dict] = []
     rng = np.random.default_rng(0)
     xla_flags = os.environ.get("XLA_FLAGS", "").strip()

@@ -29,6 +29,17 @@ def root() -> Path:
     return ROOT
 
 
+def load_script(rel: str):
+    """A repo script that is not in a package (``launch/``, ``docs/``, ``benchmarks/``) as a module."""
+    import importlib.util
+
+    path = ROOT / rel
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    m = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(m)
+    return m
+
+
 def tiny_model_config(**overrides):
     from uva_jax.configs_io import apply_override, load_config, model_config
 

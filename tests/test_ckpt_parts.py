@@ -3,20 +3,13 @@ only the newest checkpoint step with --latest-only; clear refusals."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parent.parent
+from conftest import load_script
 
 
 def _mod():
-    spec = importlib.util.spec_from_file_location("ckpt_parts", ROOT / "launch" / "ckpt_parts.py")
-    m = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(m)
-    return m
+    return load_script("launch/ckpt_parts.py")
 
 
 def test_pack_unpack_roundtrip(tmp_path):

@@ -1,15 +1,10 @@
 """benchmarks/kernel_profile.py: kernel names -> coarse classes (first match wins)."""
 
-import importlib.util
-
-from conftest import ROOT
+from conftest import load_script
 
 
 def _mod():
-    spec = importlib.util.spec_from_file_location("kernel_profile", ROOT / "benchmarks" / "kernel_profile.py")
-    m = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(m)
-    return m
+    return load_script("benchmarks/kernel_profile.py")
 
 
 def test_classes_of_gpu_kernel_names():

@@ -3,20 +3,17 @@ run_info that docs/make_results.py reads."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from conftest import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def _mod():
-    spec = importlib.util.spec_from_file_location("lease_pusht", ROOT / "launch" / "lease_pusht.py")
-    m = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(m)
-    return m
+    return load_script("launch/lease_pusht.py")
 
 
 def test_variants_with_their_own_config():

@@ -3,18 +3,14 @@ the paper's, written between the markers of a markdown file (idempotent)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from conftest import load_script
 
 
 def _mod():
-    spec = importlib.util.spec_from_file_location("make_results", ROOT / "docs" / "make_results.py")
-    m = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(m)
-    return m
+    return load_script("docs/make_results.py")
 
 
 def _summary(d: Path, **kw) -> None:
