@@ -215,12 +215,15 @@ def _cost(fn, args) -> dict:
     return {"gflop": flops / 1e9 if flops is not None else float("nan")}
 
 
-def policy_floor(model: UVA, b: int, steps_list: list[int], card: str) -> dict[int, float]:
+def policy_floor(
+    model: UVA, b: int, steps_list: list[int], card: str, parts_out: dict | None = None
+) -> dict[int, float]:
     """Roofline floor (ms) of a whole policy call at batch ``b`` per action-step count on ``card``:
     the VAE encode of the model's history frames, the trunk pass, the aggregation and ``steps``
     denoiser evaluations, each at ``max(FLOPs / dense bf16 peak, its weights once / HBM bandwidth)``
     (FLOPs from the CPU-lowered HLO of abstract inputs: nothing is run). Launch latency, host work
-    and activations are not in it, so it is a lower bound. {} for a card of unknown peak."""
+    and activations are not in it, so it is a lower bound. {} for a card of unknown peak.
+    ``parts_out`` (a dict) receives each part's GFLOPs."""
     import jax.numpy as jnp
 
     cfg = model.config
@@ -252,12 +255,17 @@ def policy_floor(model: UVA, b: int, steps_list: list[int], card: str) -> dict[i
         (agg, (params, z), params["action_head"]["agg"], cfg.compute_dtype),
     ]
     fixed = 0.0
-    for fn, args, tree, dt in parts:
-        f = roofline_ms(_cost(fn, args)["gflop"] * 1e9, _nbytes(tree, dt), card)
+    for name, (fn, args, tree, dt) in zip(("vae_encode", "trunk", "action_agg"), parts, strict=True):
+        gflop = _cost(fn, args)["gflop"]
+        if parts_out is not None:
+            parts_out[name] = gflop
+        f = roofline_ms(gflop * 1e9, _nbytes(tree, dt), card)
         if f is None:
             return {}
         fixed += f
     head_gflop = _cost(jax.jit(one_eval), (params, cond))["gflop"]
+    if parts_out is not None:
+        parts_out["head_eval_x1"] = head_gflop
     head_bytes = _nbytes(params["action_head"]["net"], cfg.compute_dtype)
     return {n: fixed + roofline_ms(n * head_gflop * 1e9, head_bytes, card) for n in steps_list}
 
@@ -286,6 +294,25 @@ def csv(text: str, cast=str) -> list:
     return [cast(x.strip()) for x in text.split(",") if x.strip()]
 
 
+def print_floors(args) -> int:
+    """``--floors-only``: the roofline floors of whole policy calls, nothing timed."""
+    card = args.floor_card or "H100"
+    print(f"roofline floors on {card} (dense bf16 peak / HBM, weights read once; no launch latency, no activations)")
+    print(f"{'config':<7}{'dtype':<6}{'B':>4}{'steps':>7}{'floor ms':>10}  GFLOP: vae_encode / trunk / agg / head x1")
+    for variant in csv(args.configs):
+        cfg = model_config(load_config(f"{args.config_file}:{variant}", args.set))
+        for dname in csv(args.dtypes):
+            dtype = DTYPES.get(dname, dname)
+            model = UVA(dataclasses.replace(cfg, compute_dtype=dtype, vae_dtype=dtype))
+            for b in csv(args.batches, int):
+                parts: dict = {}
+                fl = policy_floor(model, b, csv(args.steps, int), card, parts)
+                g = " / ".join(f"{parts[k]:.1f}" for k in ("vae_encode", "trunk", "action_agg", "head_eval_x1"))
+                for steps, ms in fl.items():
+                    print(f"{variant:<7}{dname:<6}{b:>4}{steps:>7}{ms:>10.2f}  {g}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--configs", default="small,paper", help="variants of configs/uva_pusht.py (tiny|small|paper)")
@@ -308,6 +335,12 @@ def main(argv=None) -> int:
         default=None,
         help="card for the breakdown's roofline floors (default: this device if known, else H100)",
     )
+    p.add_argument(
+        "--floors-only",
+        action="store_true",
+        help="print the roofline floor of a whole call (and each part's GFLOPs) per config / dtype / batch / steps"
+        " from abstract shapes, timing nothing (runs on a CPU)",
+    )
     p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
     p.add_argument(
         "--variant",
@@ -318,6 +351,8 @@ def main(argv=None) -> int:
     )
     args = p.parse_args(argv)
 
+    if args.floors_only:
+        return print_floors(args)
     if args.compilation_cache:
         enable_compilation_cache(args.compilation_cache)
     dev = jax.devices()[0]

@@ -32,8 +32,8 @@ class Rollouts:
 
 
 @functools.lru_cache(maxsize=8)
-def _rollout_fn(pixels: bool, steps: int, params: ExpertParams):
-    env = PushTEnv(PushTConfig(pixels=pixels))
+def _rollout_fn(pixels: bool, steps: int, params: ExpertParams, dynamics: str = "quasistatic"):
+    env = PushTEnv(PushTConfig(pixels=pixels, dynamics=dynamics))
 
     def run(init_states, goals, key):
         n = init_states.shape[0]
@@ -74,11 +74,12 @@ def expert_rollouts(
     steps: int = geo.MAX_EPISODE_STEPS,
     pixels: bool = False,
     params: ExpertParams | None = None,
+    dynamics: str = "quasistatic",
 ) -> Rollouts:
     params = params or ExpertParams()
     n = len(init_states)
     goals = np.tile(geo.GOAL_POSE, (n, 1)) if goals is None else np.asarray(goals, np.float32)
-    rec, first = _rollout_fn(pixels, steps, params)(
+    rec, first = _rollout_fn(pixels, steps, params, dynamics)(
         jnp.asarray(init_states, jnp.float32), jnp.asarray(goals, jnp.float32), key
     )
     rec = jax.tree_util.tree_map(lambda x: np.swapaxes(np.asarray(x), 0, 1), rec)
