@@ -2,7 +2,7 @@
 to gym-pusht 0.1.8's single-env CPU figure measured in the same run.
 
     python benchmarks/env_throughput.py [--sizes 1,256,4096,16384] [--steps 30] [--no-pixels]
-      [--gym-steps 300] [--devices 1,8]
+      [--gym-steps 300] [--devices 1,8] [--dynamics quasistatic,pymunk] [--solver 1,2]
 
 ``--devices`` splits the envs over that many local devices (a 1-D ``env`` mesh; the sharded MJX
 evaluation of the runner does the same): one row per (devices, envs), with the scaling efficiency
@@ -15,16 +15,19 @@ block (contact-rich), timed after compilation; gym-pusht runs ``--gym-steps`` st
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
 
+from uva_jax.envs import pusht_physics as phys
 from uva_jax.envs.pusht import PushTConfig, PushTEnv
 
 
-def mjx_rate(n: int, steps: int, pixels: bool, devices: int = 1) -> tuple[float, float]:
-    env = PushTEnv(PushTConfig(pixels=pixels))
+def mjx_rate(n: int, steps: int, pixels: bool, devices: int = 1, dynamics: str = "quasistatic") -> tuple[float, float]:
+    env = PushTEnv(PushTConfig(pixels=pixels, dynamics=dynamics))
     devs = jax.local_devices()[:devices]
     if len(devs) < devices:
         raise SystemExit(f"--devices {devices}: only {len(devs)} local devices")
@@ -105,32 +108,55 @@ def main() -> None:
     p.add_argument("--gym-steps", type=int, default=300)
     p.add_argument("--no-pixels", action="store_true")
     p.add_argument("--devices", default="1", help="comma list of device counts to split the envs over")
-    args = p.parse_args()
-    dev = jax.devices()[0]
-    print(
-        f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.local_device_count()} | jax {jax.__version__}"
+    p.add_argument("--dynamics", default="quasistatic", help="comma list (uva_jax.envs.pusht_physics.DYNAMICS)")
+    p.add_argument(
+        "--solver", default=None, help="ITERATIONS,LS_ITERATIONS of MJX's Newton solver (default: pusht_physics.SOLVER)"
     )
+    p.add_argument("--json", default=None, help="write the rows as JSON here")
+    args = p.parse_args()
+    dyns = [x for x in args.dynamics.split(",") if x]
+    if args.solver:
+        it, ls = (int(x) for x in args.solver.split(","))
+        for dyn in dyns:
+            phys.set_solver(dyn, it, ls)
+    dev = jax.devices()[0]
+    label = f"{dev.platform} {getattr(dev, 'device_kind', '')} x{jax.local_device_count()}"
+    print(f"device: {label} | jax {jax.__version__}")
+    rows: list[dict] = []
+
+    def dump() -> None:
+        if args.json:
+            head = {"device": label, "jax": jax.__version__, "pixels": not args.no_pixels, "steps": args.steps}
+            head |= {"solver": {d: list(phys.SOLVER[d]) for d in dyns}, "gym_pusht_steps_per_s": gym}
+            Path(args.json).write_text(json.dumps({**head, "rows": rows}, indent=1))
+
     gym = None
     if args.gym_steps:
         try:
             gym = gym_rate(args.gym_steps)
         except ImportError:
             print("gym-pusht not installed: skipping its baseline")
-    print(f"{'devices':>7} {'envs':>7} {'env-steps/s':>14} {'x gym-pusht':>12} {'efficiency':>10} {'compile s':>10}")
+    print("solver (iterations, ls_iterations): " + ", ".join(f"{d} {phys.SOLVER[d]}" for d in dyns))
+    hdr = f"{'dynamics':<12}{'devices':>7} {'envs':>7} {'env-steps/s':>14}"
+    print(hdr + f" {'x gym-pusht':>12} {'efficiency':>10} {'compile s':>10}")
     if gym:
-        print(f"{'-':>7} {'gym':>7} {gym:>14,.0f} {1.0:>12.1f} {'-':>10} {'-':>10}")
-    one: dict[int, float] = {}  # envs per device -> 1-device rate
-    for d in [int(s) for s in args.devices.split(",")]:
-        for n in [int(s) for s in args.sizes.split(",")]:
-            if n % d:
-                continue
-            rate, comp = mjx_rate(n, args.steps, not args.no_pixels, d)
-            if d == 1:
-                one[n] = rate
-            ratio = f"{rate / gym:.1f}" if gym else "-"
-            base = one.get(n // d)
-            eff = f"{rate / (d * base):.2f}" if base else "-"
-            print(f"{d:>7} {n:>7} {rate:>14,.0f} {ratio:>12} {eff:>10} {comp:>10.1f}")
+        print(f"{'gym-pusht':<12}{'-':>7} {'gym':>7} {gym:>14,.0f} {1.0:>12.1f} {'-':>10} {'-':>10}")
+    for dyn in dyns:
+        one: dict[int, float] = {}  # envs per device -> 1-device rate
+        for d in [int(s) for s in args.devices.split(",")]:
+            for n in [int(s) for s in args.sizes.split(",")]:
+                if n % d:
+                    continue
+                rate, comp = mjx_rate(n, args.steps, not args.no_pixels, d, dyn)
+                if d == 1:
+                    one[n] = rate
+                ratio = f"{rate / gym:.1f}" if gym else "-"
+                base = one.get(n // d)
+                eff = f"{rate / (d * base):.2f}" if base else "-"
+                print(f"{dyn:<12}{d:>7} {n:>7} {rate:>14,.0f} {ratio:>12} {eff:>10} {comp:>10.1f}", flush=True)
+                rows.append({"dynamics": dyn, "devices": d, "envs": n, "env_steps_per_s": rate, "compile_s": comp})
+                rows[-1]["x_gym_pusht"] = rate / gym if gym else None
+                dump()
 
 
 if __name__ == "__main__":

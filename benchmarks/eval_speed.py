@@ -18,7 +18,7 @@ episode runs to the limit: 38 policy calls of the whole batch, 8 actions execute
 call). The official code's eval loop is ``predict_action`` at the runner's batch once per call: the
 number to set beside ours is ``calls`` x the official policy time at that batch
 (``benchmarks/official/policy_latency.py --batches 50``), measured on the same card.
-CPU smoke run: ``--config tiny --episodes 4 --warm 1``.
+CPU smoke run: ``--config tiny --set model.image_size=96 --episodes 4 --warm 1 --max-steps 40``.
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ from policy_latency import DTYPES, csv, device_label, host_init  # noqa: E402  (
 
 from uva_jax.configs_io import load_config, model_config  # noqa: E402
 from uva_jax.data.transforms import MinMaxNormalizer  # noqa: E402
+from uva_jax.envs import pusht_physics as phys  # noqa: E402
 from uva_jax.envs.pusht import make_pusht  # noqa: E402
 from uva_jax.envs.samplers import states_for_seeds  # noqa: E402
 from uva_jax.evaluation.backends import MJXBackend  # noqa: E402
@@ -101,8 +102,12 @@ def main(argv=None) -> int:
     p.add_argument("--warm", type=int, default=2, help="warm evaluations after the cold one")
     p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
     p.add_argument("--compilation-cache", default=None)
+    p.add_argument("--dynamics", default="quasistatic", help="PushT physics (uva_jax.envs.pusht_physics.DYNAMICS)")
+    p.add_argument("--solver", default=None, help="ITERATIONS,LS_ITERATIONS of MJX's Newton solver")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    if args.solver:
+        phys.set_solver(args.dynamics, *(int(x) for x in args.solver.split(",")))
     if args.compilation_cache:
         enable_compilation_cache(args.compilation_cache)
 
@@ -117,7 +122,7 @@ def main(argv=None) -> int:
     norm = {"action": MinMaxNormalizer.from_min_max(np.zeros(cfg.act_dim), np.full(cfg.act_dim, 512.0))}
     seeds = list(range(DP_TEST_SEED0, DP_TEST_SEED0 + args.episodes))
     init = states_for_seeds(seeds)
-    backend = MJXBackend(make_pusht(str(exp.get("task", "pusht"))))
+    backend = MJXBackend(make_pusht(str(exp.get("task", "pusht")), dynamics=args.dynamics))
     rc = RunnerConfig(
         n_obs_steps=window["n_obs_steps"],
         n_action_steps=window.get("n_action_steps", 8),
@@ -130,6 +135,7 @@ def main(argv=None) -> int:
     def dump() -> None:
         if args.json:
             head = {"device": device, "jax": jax.__version__, "config": args.config, "episodes": args.episodes}
+            head |= {"dynamics": args.dynamics, "solver": list(phys.SOLVER[args.dynamics])}
             Path(args.json).write_text(json.dumps({**head, "rows": rows}, indent=1))
 
     for dname in csv(args.dtypes):
@@ -153,6 +159,7 @@ def main(argv=None) -> int:
 
     print(
         f"device: {device} | jax {jax.__version__} | {args.config} | {args.episodes} episodes x {args.max_steps} steps"
+        f" | {args.dynamics} dynamics, solver {phys.SOLVER[args.dynamics]}"
     )
     print(
         f"{'dtype':<6}{'steps':>6}  {'policy':<10}{'cold s':>8}{'warm s':>8}{'policy s':>10}{'env s':>7}"

@@ -329,7 +329,9 @@ def main(argv=None) -> int:
     p.add_argument("--compilation-cache", default=None, help="persistent XLA cache dir (compile_s then shows hits)")
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     p.add_argument("--profile", default=None, help="write a jax.profiler trace of a few policy calls here")
-    p.add_argument("--breakdown", action="store_true", help="time the parts of a B=1 policy call separately")
+    p.add_argument("--profile-batch", type=int, default=1, help="the batch whose policy call --profile traces")
+    p.add_argument("--breakdown", action="store_true", help="time the parts of a policy call separately")
+    p.add_argument("--breakdown-batch", type=int, default=1, help="the batch of --breakdown")
     p.add_argument(
         "--floor-card",
         default=None,
@@ -420,20 +422,21 @@ def main(argv=None) -> int:
                             r = {**r, "floor_ms": floor, "floor_card": floor_card}
                         rows.append({**common, "what": "streaming", "batch": b, "steps": steps, **r})
                         print(f"  {rows[-1]}", file=sys.stderr)
-                    if args.profile and not profiled and b == 1:
+                    if args.profile and not profiled and b == args.profile_batch:
                         summary = kernel_profile.profile_calls(lambda o=obs, q=pol: q.infer(o, key=0), 3, args.profile)
                         if summary:
                             policy_row["profile"] = summary
-                            print(f"  profile ({variant} {dname} B=1, {steps} steps, per call):", file=sys.stderr)
+                            print(f"  profile ({variant} {dname} B={b}, {steps} steps, per call):", file=sys.stderr)
                             print(kernel_profile.format_summary(summary), file=sys.stderr)
                         profiled = True
                     dump()
                 del pol
             if args.breakdown:
-                parts = breakdown(model, params, 1, csv(args.steps, int), args.reps)
+                bb = args.breakdown_batch
+                parts = breakdown(model, params, bb, csv(args.steps, int), args.reps)
                 add_floors(parts, floor_card)
                 for r in parts:
-                    rows.append({**common, "what": "part:" + r.pop("part"), "batch": 1, "steps": "", **r})
+                    rows.append({**common, "what": "part:" + r.pop("part"), "batch": bb, "steps": "", **r})
                     print(f"  {rows[-1]}", file=sys.stderr)
                 dump()
             if not args.no_video and cfg.predict_video:

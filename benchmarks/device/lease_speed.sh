@@ -35,8 +35,8 @@ if [ "${1:-}" = "--wait" ]; then  # poll: wait up to N s for the run to finish, 
 fi
 mkdir -p "$D"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.85
-python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .wheels/*.whl .official/wheels/*.whl \
-  2>&1 | tail -2
+python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .wheels/*.whl \
+  $(ls .official/wheels/*.whl 2>/dev/null) 2>&1 | tail -2
 export PYTHONPATH=$PWD:/tmp/site
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$D/card.txt"
 T0=$SECONDS
@@ -84,6 +84,28 @@ stage() {
       --json "$D/policy_latency_b1_cb.json" ;;
     ours_train_xla) run ours_train_xla 240 python benchmarks/train_step.py --configs paper --batch 32 --dtypes bfloat16 \
       --inputs latents --dispatch masked --variant , --json "$D/train_step_xla.json" ;;
+    # issues 23 / 24 (2026-12-23): the MJX Newton solver's limits (iterations, ls_iterations) at the eval batch, per
+    # dynamics; 1,1 has no solver while loop left (no host round trip per iteration)
+    env_solver)
+      ET="python benchmarks/env_throughput.py --sizes 50 --steps 30 --gym-steps 0"
+      run env50_q48 90 $ET --dynamics quasistatic --json "$D/env50_q48.json"
+      run env50_p48 90 $ET --dynamics pymunk --json "$D/env50_p48.json"
+      run env50_p11 90 $ET --dynamics pymunk --solver 1,1 --json "$D/env50_p11.json"
+      run env50_p12 90 $ET --dynamics pymunk --solver 1,2 --json "$D/env50_p12.json"
+      run env50_q11 90 $ET --dynamics quasistatic --solver 1,1 --json "$D/env50_q11.json" ;;
+    env_big)  # issue 23's throughput bar (>= 1,000x gym-pusht at 16,384 envs), gym-pusht measured in the same run
+      run env_big_p11 300 python benchmarks/env_throughput.py --sizes 1,256,4096,16384 --steps 30 --gym-steps 300 \
+        --dynamics pymunk --solver 1,1 --json "$D/env_big_p11.json"
+      run env_big_48 200 python benchmarks/env_throughput.py --sizes 16384 --steps 30 --gym-steps 300 \
+        --dynamics quasistatic,pymunk --json "$D/env_big_48.json" ;;
+    eval50_p11) run eval50_p11 220 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 --steps 100 \
+      --policies streaming --warm 2 --dynamics pymunk --solver 1,1 --compilation-cache "$CACHE" \
+      --json "$D/eval_speed_p11.json" ;;
+    eval50_q48) run eval50_q48 200 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 --steps 100 \
+      --policies streaming --warm 2 --compilation-cache "$CACHE" --json "$D/eval_speed_q48.json" ;;
+    latency_b50) run latency_b50 260 python benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 50 \
+      --steps 100 --no-video --breakdown --breakdown-batch 50 --profile /tmp/prof_b50 --profile-batch 50 \
+      --compilation-cache "$CACHE" --json "$D/policy_latency_b50.json" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;
   esac
 }

@@ -43,12 +43,16 @@ CONTACT = {  # (solref, solimp) of every geom per dynamics
     "pymunk": ("-607 -107", "0.99 0.99 0.001 0.5 2"),
     "quasistatic": ("0.02 1", "0.9 0.95 0.001 0.5 2"),
 }
+# Newton solver (iterations, ls_iterations) per dynamics. Read when a model is first built
+# (``pusht_model`` caches it): benchmarks that compare settings call ``set_solver`` before any env is
+# traced, in a fresh process.
+SOLVER = {"pymunk": (4, 8), "quasistatic": (4, 8)}
 
 PUSHT_XML = f"""
 <mujoco model="pusht">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{geo.SIM_DT}" gravity="0 0 0" integrator="Euler" cone="pyramidal" solver="Newton"
-          iterations="4" ls_iterations="8">
+          iterations="{{iterations}}" ls_iterations="{{ls_iterations}}">
     <flag eulerdamp="disable"/>
   </option>
   <default>
@@ -90,7 +94,19 @@ def _check(dynamics: str) -> None:
 def pusht_xml(dynamics: str = "quasistatic") -> str:
     _check(dynamics)
     solref, solimp = CONTACT[dynamics]
-    return PUSHT_XML.replace("{solref}", solref).replace("{solimp}", solimp)
+    it, ls = SOLVER[dynamics]
+    xml = PUSHT_XML.replace("{solref}", solref).replace("{solimp}", solimp)
+    return xml.replace("{iterations}", str(it)).replace("{ls_iterations}", str(ls))
+
+
+def set_solver(dynamics: str, iterations: int, ls_iterations: int) -> None:
+    """Use these Newton solver limits for ``dynamics`` from now on (clears the model cache; programs
+    already traced keep the model they were traced with)."""
+    _check(dynamics)
+    if iterations < 1 or ls_iterations < 1:
+        raise ValueError(f"PushT solver: iterations and ls_iterations must be >= 1, got {iterations}, {ls_iterations}")
+    SOLVER[dynamics] = (int(iterations), int(ls_iterations))
+    pusht_model.cache_clear()
 
 
 @functools.lru_cache(maxsize=4)
