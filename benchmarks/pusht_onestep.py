@@ -24,6 +24,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from data_pipelines import pymunk_transitions as pt  # noqa: E402
+from uva_jax.envs import pusht_physics as phys  # noqa: E402
 from uva_jax.evaluation.onestep import onestep_errors, open_loop_errors  # noqa: E402
 
 
@@ -75,8 +76,12 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dynamics", default="quasistatic,pymunk", help="comma list (uva_jax.envs.pusht_physics.DYNAMICS)")
+    p.add_argument("--solver", action="append", default=[], help="DYN=ITERS,LS_ITERS: MJX Newton limits (repeatable)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
+    for spec in a.solver:
+        dyn, lim = spec.split("=")
+        phys.set_solver(dyn, *(int(x) for x in lim.split(",")))
     if a.data:
         d = pt.load(a.data)
         src = a.data
@@ -86,7 +91,9 @@ def main(argv=None) -> int:
         src = f"generated: {a.per_family} episodes x {a.steps} steps per family, seed {a.seed}"
     dev = jax.devices()[0]
     print(f"device: {dev.platform} | jax {jax.__version__} | {src} | {len(d['t'])} transitions")
-    out = {"source": src, "device": dev.platform, "dynamics": {}}
+    solver = {k: list(v) for k, v in phys.SOLVER.items()}
+    out = {"source": src, "device": dev.platform, "solver": solver, "dynamics": {}}
+    print("MJX solver (iterations, ls_iterations): " + ", ".join(f"{k} {v}" for k, v in phys.SOLVER.items()))
     for dyn in [x for x in a.dynamics.split(",") if x]:
         res = onestep_errors(d, dynamics=dyn)
         report(dyn, res)
