@@ -26,7 +26,9 @@ from uva_jax.envs import pusht_physics as phys
 from uva_jax.envs.pusht import PushTConfig, PushTEnv
 
 
-def mjx_rate(n: int, steps: int, pixels: bool, devices: int = 1, dynamics: str = "quasistatic") -> tuple[float, float]:
+def mjx_rate(
+    n: int, steps: int, pixels: bool, devices: int = 1, dynamics: str = phys.DEFAULT_DYNAMICS
+) -> tuple[float, float]:
     env = PushTEnv(PushTConfig(pixels=pixels, dynamics=dynamics))
     devs = jax.local_devices()[:devices]
     if len(devs) < devices:
@@ -108,7 +110,7 @@ def main() -> None:
     p.add_argument("--gym-steps", type=int, default=300)
     p.add_argument("--no-pixels", action="store_true")
     p.add_argument("--devices", default="1", help="comma list of device counts to split the envs over")
-    p.add_argument("--dynamics", default="quasistatic", help="comma list (uva_jax.envs.pusht_physics.DYNAMICS)")
+    p.add_argument("--dynamics", default=phys.DEFAULT_DYNAMICS, help="comma list (uva_jax.envs.pusht_physics.DYNAMICS)")
     p.add_argument(
         "--solver", default=None, help="ITERATIONS,LS_ITERATIONS of MJX's Newton solver (default: pusht_physics.SOLVER)"
     )

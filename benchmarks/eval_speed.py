@@ -102,7 +102,9 @@ def main(argv=None) -> int:
     p.add_argument("--warm", type=int, default=2, help="warm evaluations after the cold one")
     p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
     p.add_argument("--compilation-cache", default=None)
-    p.add_argument("--dynamics", default="quasistatic", help="PushT physics (uva_jax.envs.pusht_physics.DYNAMICS)")
+    p.add_argument(
+        "--dynamics", default=phys.DEFAULT_DYNAMICS, help="PushT physics (uva_jax.envs.pusht_physics.DYNAMICS)"
+    )
     p.add_argument("--solver", default=None, help="ITERATIONS,LS_ITERATIONS of MJX's Newton solver")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)

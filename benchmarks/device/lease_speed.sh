@@ -91,8 +91,7 @@ stage() {
       run env50_q48 90 $ET --dynamics quasistatic --json "$D/env50_q48.json"
       run env50_p48 90 $ET --dynamics pymunk --json "$D/env50_p48.json"
       run env50_p11 90 $ET --dynamics pymunk --solver 1,1 --json "$D/env50_p11.json"
-      run env50_p12 90 $ET --dynamics pymunk --solver 1,2 --json "$D/env50_p12.json"
-      run env50_q11 90 $ET --dynamics quasistatic --solver 1,1 --json "$D/env50_q11.json" ;;
+      run env50_p24 90 $ET --dynamics pymunk --solver 2,4 --json "$D/env50_p24.json" ;;
     env_big)  # issue 23's throughput bar (>= 1,000x gym-pusht at 16,384 envs), gym-pusht measured in the same run
       run env_big_p11 300 python benchmarks/env_throughput.py --sizes 1,256,4096,16384 --steps 30 --gym-steps 300 \
         --dynamics pymunk --solver 1,1 --json "$D/env_big_p11.json"
@@ -102,7 +101,7 @@ stage() {
       --policies streaming --warm 2 --dynamics pymunk --solver 1,1 --compilation-cache "$CACHE" \
       --json "$D/eval_speed_p11.json" ;;
     eval50_q48) run eval50_q48 200 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 --steps 100 \
-      --policies streaming --warm 2 --compilation-cache "$CACHE" --json "$D/eval_speed_q48.json" ;;
+      --policies streaming --warm 2 --dynamics quasistatic --compilation-cache "$CACHE" --json "$D/eval_speed_q48.json" ;;
     latency_b50) run latency_b50 260 python benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 50 \
       --steps 100 --no-video --breakdown --breakdown-batch 50 --profile /tmp/prof_b50 --profile-batch 50 \
       --compilation-cache "$CACHE" --json "$D/policy_latency_b50.json" ;;

@@ -59,7 +59,8 @@ def _policy_cmd(args: argparse.Namespace) -> int:
         from uva_jax.envs.pusht import make_pusht
         from uva_jax.evaluation.backends import MJXBackend
 
-        backend = MJXBackend(make_pusht(args.task, render=render_options(args.disturbance)))
+        kw = {} if args.dynamics is None else {"dynamics": args.dynamics}
+        backend = MJXBackend(make_pusht(args.task, render=render_options(args.disturbance), **kw))
     else:
         if args.disturbance != "none" or args.task != "pusht":
             raise SystemExit("uva-eval: --backend gym supports only --task pusht without disturbances")
@@ -112,6 +113,7 @@ def _policy_cmd(args: argparse.Namespace) -> int:
         checkpoint=str(args.checkpoint) if pol else None,
         task=args.task,
         backend=args.backend,
+        dynamics=backend.env.config.dynamics if args.backend == "mjx" else "pymunk (gym-pusht)",
         disturbance=args.disturbance,
         seeds=[seeds[0], seeds[-1]],
         action_steps=pol.num_steps if pol else None,
@@ -333,6 +335,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     q.add_argument("--num-steps", default=None, help="action diffusion steps (default: the config's)")
     q.add_argument("--disturbance", default="none", choices=["none", "background", "distractors", "goal_color"])
     q.add_argument("--backend", default="mjx", choices=["mjx", "gym"])
+    q.add_argument(
+        "--dynamics",
+        default=None,
+        choices=["quasistatic", "pymunk"],
+        help="MJX PushT contact dynamics (default: PushTConfig's; uva_jax.envs.pusht_physics)",
+    )
     q.add_argument("--videos", type=int, default=4, help="rollout videos of the first k episodes")
     q.add_argument("--seed", type=int, default=0, help="policy sampling seed")
     q.add_argument("--out", default="eval_out", type=cli_path)

@@ -51,7 +51,7 @@ class PushTConfig:
     max_steps: int = geo.MAX_EPISODE_STEPS
     # quasistatic (the T at rest before every sub-step) | pymunk (Chipmunk's sub-step order, the T's
     # velocity carried across sub-steps and env steps; see pusht_physics)
-    dynamics: str = "quasistatic"
+    dynamics: str = phys.DEFAULT_DYNAMICS
 
 
 class PushTEnv(Env):

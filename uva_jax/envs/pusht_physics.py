@@ -7,9 +7,7 @@
   velocity; it collides with the T but not with the walls (pymunk kinematic bodies ignore static
   shapes).
 - Two dynamics (``DYNAMICS``):
-  - ``"quasistatic"`` (the default): the T's velocity is zeroed before every sub-step and MuJoCo
-    integrates it after the solve; ``solref = (0.02, 1)``, ``solimp = (0.9, 0.95, 1 px)``.
-  - ``"pymunk"`` (``PushTConfig(dynamics="pymunk")``): Chipmunk's sub-step order. Each sub-step
+  - ``"pymunk"`` (the default since 2026-12-23, ``DEFAULT_DYNAMICS``): Chipmunk's sub-step order. Each sub-step
     first moves the T with the velocity that the previous sub-step's contact solve left
     (``qvel[2:5]``, carried across env steps too, as pymunk does; no observation shows it), then
     finds contacts and solves them from rest (``space.damping = 0`` zeroes the T's velocity before
@@ -18,6 +16,9 @@
     is Chipmunk's collision bias (``(1 - 0.1)^60`` per second): ``solref = (-607, -107)`` (direct
     stiffness / damping), ``solimp = (0.99, 0.99, 1 px)``. Fitted on gym-pusht transitions
     (``benchmarks/pusht_onestep.py``; docs/RESULTS.md "One-step contact dynamics").
+  - ``"quasistatic"`` (``PushTConfig(dynamics="quasistatic")``, the default until 2026-12-22): the
+    T's velocity is zeroed before every sub-step and MuJoCo integrates it after the solve;
+    ``solref = (0.02, 1)``, ``solimp = (0.9, 0.95, 1 px)``.
 - Walls are planes at the segments' inner faces (7 and 504 px); they only touch the T.
 
 Internally metres (1 m = 1000 px, keeping MuJoCo's solver tolerances in their intended range);
@@ -39,6 +40,7 @@ Array = jax.Array
 PX = 1e-3  # metres per pixel
 
 DYNAMICS = ("pymunk", "quasistatic")
+DEFAULT_DYNAMICS = "pymunk"  # PushTConfig.dynamics
 CONTACT = {  # (solref, solimp) of every geom per dynamics
     "pymunk": ("-607 -107", "0.99 0.99 0.001 0.5 2"),
     "quasistatic": ("0.02 1", "0.9 0.95 0.001 0.5 2"),
@@ -91,7 +93,7 @@ def _check(dynamics: str) -> None:
         raise ValueError(f"PushT dynamics {dynamics!r}: expected one of {DYNAMICS}")
 
 
-def pusht_xml(dynamics: str = "quasistatic") -> str:
+def pusht_xml(dynamics: str = DEFAULT_DYNAMICS) -> str:
     _check(dynamics)
     solref, solimp = CONTACT[dynamics]
     it, ls = SOLVER[dynamics]
@@ -110,14 +112,14 @@ def set_solver(dynamics: str, iterations: int, ls_iterations: int) -> None:
 
 
 @functools.lru_cache(maxsize=4)
-def pusht_model(dynamics: str = "quasistatic") -> tuple[mujoco.MjModel, mjx.Model]:
+def pusht_model(dynamics: str = DEFAULT_DYNAMICS) -> tuple[mujoco.MjModel, mjx.Model]:
     """The C model and its MJX device copy (cached, built on first use)."""
     m = mujoco.MjModel.from_xml_string(pusht_xml(dynamics))
     with jax.ensure_compile_time_eval():  # concrete device arrays even if first called under jit
         return m, mjx.put_model(m)
 
 
-def make_data(block_pose_px: Array, agent_pos_px: Array, dynamics: str = "quasistatic") -> mjx.Data:
+def make_data(block_pose_px: Array, agent_pos_px: Array, dynamics: str = DEFAULT_DYNAMICS) -> mjx.Data:
     """Physics data with the agent and the T at these poses, both at rest."""
     _, mx = pusht_model(dynamics)
     d = mjx.make_data(mx)
@@ -132,7 +134,7 @@ def _solve(mx: mjx.Model, d: mjx.Data, agent_pos: Array, agent_vel: Array) -> mj
     return d.replace(qvel=d.qvel.at[2:5].set(d.qacc[2:5] * geo.SIM_DT))
 
 
-def settle(data: mjx.Data, dynamics: str = "quasistatic") -> mjx.Data:
+def settle(data: mjx.Data, dynamics: str = DEFAULT_DYNAMICS) -> mjx.Data:
     """gym-pusht's reset takes one physics step after placing the bodies (agent at rest): nothing
     moves yet, but an overlapping T leaves it with a velocity, which moves it in the first env step.
     ``"quasistatic"`` keeps no velocity: the data unchanged."""
@@ -145,7 +147,7 @@ def settle(data: mjx.Data, dynamics: str = "quasistatic") -> mjx.Data:
 
 
 def physics_step(
-    data: mjx.Data, agent_pos: Array, agent_vel: Array, target: Array, dynamics: str = "quasistatic"
+    data: mjx.Data, agent_pos: Array, agent_vel: Array, target: Array, dynamics: str = DEFAULT_DYNAMICS
 ) -> tuple[mjx.Data, Array, Array]:
     """One 10 Hz env step = 10 sub-steps of the benchmark's PD-driven kinematic agent.
 

@@ -29,9 +29,14 @@ def contact_rich_actions(rng: np.random.Generator, agent: np.ndarray, block: np.
 
 
 def run_crosscheck(
-    n_episodes: int = 30, steps: int = 60, seed0: int = 0, check_steps: tuple[int, ...] = (10, 30, 60)
+    n_episodes: int = 30,
+    steps: int = 60,
+    seed0: int = 0,
+    check_steps: tuple[int, ...] = (10, 30, 60),
+    dynamics: str | None = None,
 ) -> dict[str, Any]:
-    """Pose errors (px, deg) at ``check_steps``, coverage errors, and image differences at the end."""
+    """Pose errors (px, deg) at ``check_steps``, coverage errors, and image differences at the end.
+    ``dynamics``: the MJX env's (``PushTConfig.dynamics``; None: its default)."""
     import gym_pusht  # noqa: F401
     import gymnasium as gym
 
@@ -60,7 +65,7 @@ def run_crosscheck(
         ref_img.append(obs["pixels"])
     ref_poses, ref_cov = np.array(ref_poses), np.array(ref_cov)
 
-    env = PushTEnv(PushTConfig(pixels=True))
+    env = PushTEnv(PushTConfig(pixels=True) if dynamics is None else PushTConfig(pixels=True, dynamics=dynamics))
     start = jnp.asarray(np.stack(inits), jnp.float32)
 
     def reset(s5):

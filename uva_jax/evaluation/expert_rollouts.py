@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from uva_jax.envs import pusht_geometry as geo
+from uva_jax.envs import pusht_physics as phys
 from uva_jax.envs.experts import ExpertParams, pusht_expert_act, pusht_expert_init
 from uva_jax.envs.pusht import PushTConfig, PushTEnv
 
@@ -32,7 +33,7 @@ class Rollouts:
 
 
 @functools.lru_cache(maxsize=8)
-def _rollout_fn(pixels: bool, steps: int, params: ExpertParams, dynamics: str = "quasistatic"):
+def _rollout_fn(pixels: bool, steps: int, params: ExpertParams, dynamics: str = phys.DEFAULT_DYNAMICS):
     env = PushTEnv(PushTConfig(pixels=pixels, dynamics=dynamics))
 
     def run(init_states, goals, key):
@@ -74,7 +75,7 @@ def expert_rollouts(
     steps: int = geo.MAX_EPISODE_STEPS,
     pixels: bool = False,
     params: ExpertParams | None = None,
-    dynamics: str = "quasistatic",
+    dynamics: str = phys.DEFAULT_DYNAMICS,
 ) -> Rollouts:
     params = params or ExpertParams()
     n = len(init_states)
