@@ -92,11 +92,11 @@ stage() {
       run env50_p48 90 $ET --dynamics pymunk --json "$D/env50_p48.json"
       run env50_p11 90 $ET --dynamics pymunk --solver 1,1 --json "$D/env50_p11.json"
       run env50_p24 90 $ET --dynamics pymunk --solver 2,4 --json "$D/env50_p24.json" ;;
-    env_big)  # issue 23's throughput bar (>= 1,000x gym-pusht at 16,384 envs), gym-pusht measured in the same run
-      run env_big_p11 300 python benchmarks/env_throughput.py --sizes 1,256,4096,16384 --steps 30 --gym-steps 300 \
-        --dynamics pymunk --solver 1,1 --json "$D/env_big_p11.json"
-      run env_big_48 200 python benchmarks/env_throughput.py --sizes 16384 --steps 30 --gym-steps 300 \
-        --dynamics quasistatic,pymunk --json "$D/env_big_48.json" ;;
+    # issue 23's throughput bar (>= 1,000x gym-pusht at 16,384 envs), gym-pusht measured in the same run
+    env_big_p11) run env_big_p11 300 python benchmarks/env_throughput.py --sizes 256,4096,16384 --steps 30 \
+      --gym-steps 300 --dynamics pymunk --solver 1,1 --json "$D/env_big_p11.json" ;;
+    env_big_48) run env_big_48 200 python benchmarks/env_throughput.py --sizes 16384 --steps 30 --gym-steps 300 \
+      --dynamics quasistatic,pymunk --json "$D/env_big_48.json" ;;
     eval50_p11) run eval50_p11 220 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 --steps 100 \
       --policies streaming --warm 2 --dynamics pymunk --solver 1,1 --compilation-cache "$CACHE" \
       --json "$D/eval_speed_p11.json" ;;
