@@ -112,15 +112,16 @@ def main() -> None:
     p.add_argument("--devices", default="1", help="comma list of device counts to split the envs over")
     p.add_argument("--dynamics", default=phys.DEFAULT_DYNAMICS, help="comma list (uva_jax.envs.pusht_physics.DYNAMICS)")
     p.add_argument(
-        "--solver", default=None, help="ITERATIONS,LS_ITERATIONS of MJX's Newton solver (default: pusht_physics.SOLVER)"
+        "--solver",
+        default=None,
+        help="I,L[,P]: MJX Newton iterations, ls_iterations, passes (default: pusht_physics.SOLVER)",
     )
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     args = p.parse_args()
     dyns = [x for x in args.dynamics.split(",") if x]
     if args.solver:
-        it, ls = (int(x) for x in args.solver.split(","))
         for dyn in dyns:
-            phys.set_solver(dyn, it, ls)
+            phys.set_solver(dyn, *phys.parse_solver(args.solver))
     dev = jax.devices()[0]
     label = f"{dev.platform} {getattr(dev, 'device_kind', '')} x{jax.local_device_count()}"
     print(f"device: {label} | jax {jax.__version__}")
@@ -138,7 +139,7 @@ def main() -> None:
             gym = gym_rate(args.gym_steps)
         except ImportError:
             print("gym-pusht not installed: skipping its baseline")
-    print("solver (iterations, ls_iterations): " + ", ".join(f"{d} {phys.SOLVER[d]}" for d in dyns))
+    print("solver (iterations, ls_iterations, passes): " + ", ".join(f"{d} {phys.SOLVER[d]}" for d in dyns))
     hdr = f"{'dynamics':<12}{'devices':>7} {'envs':>7} {'env-steps/s':>14}"
     print(hdr + f" {'x gym-pusht':>12} {'efficiency':>10} {'compile s':>10}")
     if gym:

@@ -105,11 +105,11 @@ def main(argv=None) -> int:
     p.add_argument(
         "--dynamics", default=phys.DEFAULT_DYNAMICS, help="PushT physics (uva_jax.envs.pusht_physics.DYNAMICS)"
     )
-    p.add_argument("--solver", default=None, help="ITERATIONS,LS_ITERATIONS of MJX's Newton solver")
+    p.add_argument("--solver", default=None, help="ITERATIONS,LS_ITERATIONS[,PASSES] of MJX's Newton solver")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     if args.solver:
-        phys.set_solver(args.dynamics, *(int(x) for x in args.solver.split(",")))
+        phys.set_solver(args.dynamics, *phys.parse_solver(args.solver))
     if args.compilation_cache:
         enable_compilation_cache(args.compilation_cache)
 

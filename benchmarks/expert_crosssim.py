@@ -69,12 +69,12 @@ def main(argv=None) -> int:
     p.add_argument("--dp-seeds", default="100000:100100", help="START:STOP of DP legacy seeds ('' for none)")
     p.add_argument("--gym-seeds", default="", help="START:STOP of gym-pusht seeds (its own sampler; '' for none)")
     p.add_argument("--dynamics", default="quasistatic,pymunk")
-    p.add_argument("--solver", action="append", default=[], help="DYN=ITERS,LS_ITERS: MJX Newton limits (repeatable)")
+    p.add_argument("--solver", action="append", default=[], help="DYN=I,L[,P]: MJX Newton limits (repeatable)")
     p.add_argument("--json", default=None, help="per-seed results and the tables as JSON")
     a = p.parse_args(argv)
     for spec in a.solver:
         dyn, lim = spec.split("=")
-        phys.set_solver(dyn, *(int(x) for x in lim.split(",")))
+        phys.set_solver(dyn, *phys.parse_solver(lim))
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     import gym_pusht  # noqa: F401
     import gymnasium as gym
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     env = gym.make("gym_pusht/PushT-v0", obs_type="state")
     dyns = [d for d in a.dynamics.split(",") if d]
     out: dict = {"solver": {d: list(phys.SOLVER[d]) for d in dyns}, "dynamics": {}, "samplers": {}}
-    print("MJX solver (iterations, ls_iterations): " + ", ".join(f"{d} {phys.SOLVER[d]}" for d in dyns))
+    print("MJX solver (iterations, ls_iterations, passes): " + ", ".join(f"{d} {phys.SOLVER[d]}" for d in dyns))
     for sampler, seeds in (("dp_legacy", _seeds(a.dp_seeds)), ("gym_pusht", _seeds(a.gym_seeds))):
         if not seeds:
             continue

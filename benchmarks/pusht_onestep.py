@@ -76,12 +76,12 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dynamics", default="quasistatic,pymunk", help="comma list (uva_jax.envs.pusht_physics.DYNAMICS)")
-    p.add_argument("--solver", action="append", default=[], help="DYN=ITERS,LS_ITERS: MJX Newton limits (repeatable)")
+    p.add_argument("--solver", action="append", default=[], help="DYN=I,L[,P]: MJX Newton limits (repeatable)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     for spec in a.solver:
         dyn, lim = spec.split("=")
-        phys.set_solver(dyn, *(int(x) for x in lim.split(",")))
+        phys.set_solver(dyn, *phys.parse_solver(lim))
     if a.data:
         d = pt.load(a.data)
         src = a.data
@@ -93,7 +93,7 @@ def main(argv=None) -> int:
     print(f"device: {dev.platform} | jax {jax.__version__} | {src} | {len(d['t'])} transitions")
     solver = {k: list(v) for k, v in phys.SOLVER.items()}
     out = {"source": src, "device": dev.platform, "solver": solver, "dynamics": {}}
-    print("MJX solver (iterations, ls_iterations): " + ", ".join(f"{k} {v}" for k, v in phys.SOLVER.items()))
+    print("MJX solver (iterations, ls_iterations, passes): " + ", ".join(f"{k} {v}" for k, v in phys.SOLVER.items()))
     for dyn in [x for x in a.dynamics.split(",") if x]:
         res = onestep_errors(d, dynamics=dyn)
         report(dyn, res)

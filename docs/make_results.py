@@ -550,18 +550,35 @@ def speed_figures(folder: Path) -> dict[str, dict[str, Any]]:
                 "detail": f"official predict_action {ms:.1f} ms / ours {best['median_ms']:.2f} ms "
                 f"({best['dtype']}), B=1",
             }
-    evals = [
-        r
-        for f in sorted(folder.glob("eval_speed*.json"))
-        if (_load(f) or {}).get("episodes") == 50 and (_load(f) or {}).get("config") == "paper"
-        for r in _rows(f)
-    ]
+    evals = []
+    for f in sorted(folder.glob("eval_speed*.json")):
+        d = _load(f) or {}
+        if d.get("episodes") == 50 and d.get("config") == "paper":
+            env = "quasistatic dynamics"  # runs before 2026-12-23 name none
+            if "dynamics" in d:
+                env = f"{d['dynamics']} dynamics, solver {tuple(d['solver'])}"
+            evals += [{**r, "env": env} for r in _rows(f)]
     if evals:
         best = min(evals, key=lambda r: r["warm_s"])
         out["eval50_warm_s"] = {
             "value": round(float(best["warm_s"]), 2),
             "detail": f"{best['policy']} policy ({best['dtype']}, {best['steps']} action steps): policy "
-            f"{best['policy_s']:.2f} s + env {best['env_s']:.2f} s, compile + first run {best['cold_s']:.1f} s",
+            f"{best['policy_s']:.2f} s + env {best['env_s']:.2f} s ({best['env']}), compile + first run "
+            f"{best['cold_s']:.1f} s",
+        }
+    # issue 23: MJX PushT env-steps/s at 16,384 envs (96x96 pixels) against gym-pusht in the same run
+    envs = []
+    for f in sorted(folder.glob("env_*.json")):
+        d = _load(f) or {}
+        for r in _rows(f):
+            if r.get("envs") == 16384 and r.get("devices", 1) == 1 and d.get("gym_pusht_steps_per_s"):
+                envs.append({**r, "gym": d["gym_pusht_steps_per_s"], "solver": d.get("solver", {}).get(r["dynamics"])})
+    if envs:
+        best = max(envs, key=lambda r: r["env_steps_per_s"])
+        out["env_x_gym_pusht_16384"] = {
+            "value": round(best["env_steps_per_s"] / best["gym"], 1),
+            "detail": f"{best['env_steps_per_s']:,.0f} env-steps/s (96x96 pixels, {best['dynamics']} dynamics, "
+            f"solver {tuple(best['solver'] or ())}) / gym-pusht {best['gym']:.0f} on the host CPU",
         }
     return out
 

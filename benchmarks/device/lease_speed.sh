@@ -92,6 +92,14 @@ stage() {
       run env50_p48 90 $ET --dynamics pymunk --json "$D/env50_p48.json"
       run env50_p11 90 $ET --dynamics pymunk --solver 1,1 --json "$D/env50_p11.json"
       run env50_p24 90 $ET --dynamics pymunk --solver 2,4 --json "$D/env50_p24.json" ;;
+    env_passes)  # one-iteration solves repeated without a loop (pusht_physics.SOLVER passes), and 2 iterations
+      ET="python benchmarks/env_throughput.py --sizes 50 --steps 30 --gym-steps 0 --dynamics pymunk"
+      run env50_p112 90 $ET --solver 1,1,2 --json "$D/env50_p112.json"
+      run env50_p21 90 $ET --solver 2,1 --json "$D/env50_p21.json"
+      run env50_p113 90 $ET --solver 1,1,3 --json "$D/env50_p113.json" ;;
+    eval50_p112) run eval50_p112 220 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
+      --steps 100 --policies streaming --warm 2 --dynamics pymunk --solver 1,1,2 --compilation-cache "$CACHE" \
+      --json "$D/eval_speed_p112.json" ;;
     # issue 23's throughput bar (>= 1,000x gym-pusht at 16,384 envs), gym-pusht measured in the same run
     env_big_p11) run env_big_p11 300 python benchmarks/env_throughput.py --sizes 256,4096,16384 --steps 30 \
       --gym-steps 300 --dynamics pymunk --solver 1,1 --json "$D/env_big_p11.json" ;;

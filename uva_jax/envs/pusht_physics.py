@@ -34,7 +34,9 @@ import jax.numpy as jnp
 import mujoco
 
 from uva_jax.envs import pusht_geometry as geo
-from uva_jax.envs.mjx_quiet import mjx
+
+from uva_jax.envs.mjx_quiet import mjx  # isort: skip  (before anything else imports mujoco.mjx)
+from mujoco.mjx._src import solver as mjx_solver  # isort: skip  (the solve alone, for SOLVER passes)
 
 Array = jax.Array
 PX = 1e-3  # metres per pixel
@@ -45,10 +47,12 @@ CONTACT = {  # (solref, solimp) of every geom per dynamics
     "pymunk": ("-607 -107", "0.99 0.99 0.001 0.5 2"),
     "quasistatic": ("0.02 1", "0.9 0.95 0.001 0.5 2"),
 }
-# Newton solver (iterations, ls_iterations) per dynamics. Read when a model is first built
+# Newton solver (iterations, ls_iterations, passes) per dynamics. Read when a model is first built
 # (``pusht_model`` caches it): benchmarks that compare settings call ``set_solver`` before any env is
-# traced, in a fresh process.
-SOLVER = {"pymunk": (4, 8), "quasistatic": (4, 8)}
+# traced, in a fresh process. MJX runs more than one iteration in a ``while`` loop that checks
+# convergence on the host once per iteration (a GPU round trip); ``passes`` > 1 ("pymunk" only)
+# instead repeats a one-iteration solve, warm-started from the previous pass, with no loop.
+SOLVER = {"pymunk": (1, 1, 1), "quasistatic": (4, 8, 1)}
 
 PUSHT_XML = f"""
 <mujoco model="pusht">
@@ -96,19 +100,35 @@ def _check(dynamics: str) -> None:
 def pusht_xml(dynamics: str = DEFAULT_DYNAMICS) -> str:
     _check(dynamics)
     solref, solimp = CONTACT[dynamics]
-    it, ls = SOLVER[dynamics]
+    it, ls, _ = SOLVER[dynamics]
     xml = PUSHT_XML.replace("{solref}", solref).replace("{solimp}", solimp)
     return xml.replace("{iterations}", str(it)).replace("{ls_iterations}", str(ls))
 
 
-def set_solver(dynamics: str, iterations: int, ls_iterations: int) -> None:
+def set_solver(dynamics: str, iterations: int, ls_iterations: int, passes: int = 1) -> None:
     """Use these Newton solver limits for ``dynamics`` from now on (clears the model cache; programs
     already traced keep the model they were traced with)."""
     _check(dynamics)
-    if iterations < 1 or ls_iterations < 1:
-        raise ValueError(f"PushT solver: iterations and ls_iterations must be >= 1, got {iterations}, {ls_iterations}")
-    SOLVER[dynamics] = (int(iterations), int(ls_iterations))
+    if min(iterations, ls_iterations, passes) < 1:
+        got = f"{iterations}, {ls_iterations}, {passes}"
+        raise ValueError(f"PushT solver: iterations, ls_iterations and passes must be >= 1, got {got}")
+    if passes > 1 and (dynamics != "pymunk" or iterations != 1):
+        raise ValueError(
+            f"PushT solver: passes > 1 needs dynamics 'pymunk' and iterations 1, got {dynamics!r}, {iterations}"
+        )
+    SOLVER[dynamics] = (int(iterations), int(ls_iterations), int(passes))
     pusht_model.cache_clear()
+
+
+def parse_solver(text: str) -> tuple[int, int, int]:
+    """``"I,L"`` or ``"I,L,P"`` (iterations, ls_iterations, passes) -> a ``SOLVER`` entry."""
+    try:
+        v = [int(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) not in (2, 3):
+        raise ValueError(f"PushT solver {text!r}: expected ITERATIONS,LS_ITERATIONS[,PASSES] (integers)")
+    return (v[0], v[1], v[2] if len(v) == 3 else 1)
 
 
 @functools.lru_cache(maxsize=4)
@@ -131,6 +151,8 @@ def _solve(mx: mjx.Model, d: mjx.Data, agent_pos: Array, agent_vel: Array) -> mj
     """Contacts at the current poses, solved from a T at rest; the solved T velocity goes to qvel."""
     qvel = jnp.concatenate([agent_vel * PX, jnp.zeros((3,), d.qvel.dtype)])
     d = mjx.forward(mx, d.replace(qpos=d.qpos.at[0:2].set(agent_pos * PX), qvel=qvel))
+    for _ in range(SOLVER["pymunk"][2] - 1):  # more one-iteration passes, each from the last one's qacc
+        d = mjx_solver.solve(mx, d.replace(qacc_warmstart=d.qacc))
     return d.replace(qvel=d.qvel.at[2:5].set(d.qacc[2:5] * geo.SIM_DT))
 
 
