@@ -45,8 +45,9 @@ def test_physics_matches_gym_pusht_after_contact_rich_pushes():
     assert np.median(res["displacement_px"]) > 50  # the pushes really moved the T
     assert np.median(e) <= 0.5, e
     # Open loop over 60 contact-rich steps is chaotic: a few episodes diverge by px whatever the
-    # dynamics. 2026-12-23, these 12 episodes: "pymunk" (default) median 0.35, 10 / 12 <= 0.53 px,
-    # the other two 2.25 and 4.85 (p90 2.08); "quasistatic" median 0.45, p90 0.83, max 3.51. The
+    # dynamics. 2026-12-23, these 12 episodes: "pymunk" (default, solver (1, 1, 2), the same as
+    # (4, 8, 1) here) median 0.35, 10 / 12 <= 0.53 px, the other two 2.25 and 4.85 (p90 2.08);
+    # solver (1, 1, 1) p90 4.59 (three diverge); "quasistatic" median 0.45, p90 0.83, max 3.51. The
     # one-step error, where "pymunk" is 10x closer, is tested in test_pusht_onestep.py.
     assert np.mean(e <= 1.0) >= 0.75, e
     assert np.percentile(e, 90) <= 2.5, e

@@ -52,7 +52,11 @@ CONTACT = {  # (solref, solimp) of every geom per dynamics
 # traced, in a fresh process. MJX runs more than one iteration in a ``while`` loop that checks
 # convergence on the host once per iteration (a GPU round trip); ``passes`` > 1 ("pymunk" only)
 # instead repeats a one-iteration solve, warm-started from the previous pass, with no loop.
-SOLVER = {"pymunk": (1, 1, 1), "quasistatic": (4, 8, 1)}
+# "pymunk" (1, 1, 2): two Newton steps without the loop, as close to gym-pusht as (4, 8, 1) (one
+# step, open loop and closed loop); (4, 8, 1) ran 4,000 env-steps/s at 50 envs on an H100 and
+# (1, 1, 1) 25,103, but one Newton step alone drifts more in jams (docs/RESULTS.md "MJX solver
+# limits", 2026-12-23).
+SOLVER = {"pymunk": (1, 1, 2), "quasistatic": (4, 8, 1)}
 
 PUSHT_XML = f"""
 <mujoco model="pusht">
@@ -151,9 +155,10 @@ def _solve(mx: mjx.Model, d: mjx.Data, agent_pos: Array, agent_vel: Array) -> mj
     """Contacts at the current poses, solved from a T at rest; the solved T velocity goes to qvel."""
     qvel = jnp.concatenate([agent_vel * PX, jnp.zeros((3,), d.qvel.dtype)])
     d = mjx.forward(mx, d.replace(qpos=d.qpos.at[0:2].set(agent_pos * PX), qvel=qvel))
+    w0 = d.qacc_warmstart  # what the next sub-step's first pass starts from, as with a looped solve
     for _ in range(SOLVER["pymunk"][2] - 1):  # more one-iteration passes, each from the last one's qacc
         d = mjx_solver.solve(mx, d.replace(qacc_warmstart=d.qacc))
-    return d.replace(qvel=d.qvel.at[2:5].set(d.qacc[2:5] * geo.SIM_DT))
+    return d.replace(qvel=d.qvel.at[2:5].set(d.qacc[2:5] * geo.SIM_DT), qacc_warmstart=w0)
 
 
 def settle(data: mjx.Data, dynamics: str = DEFAULT_DYNAMICS) -> mjx.Data:
