@@ -76,3 +76,34 @@ def test_pymunk_dynamics_carries_the_T_velocity_across_env_steps():
 def test_unknown_dynamics_is_named():
     with pytest.raises(ValueError, match=r"PushT dynamics 'soft': expected one of \('pymunk', 'quasistatic'\)"):
         phys.physics_step(phys.make_data(jnp.zeros(3), jnp.zeros(2)), jnp.zeros(2), jnp.zeros(2), jnp.zeros(2), "soft")
+
+
+def test_solver_passes_equal_looped_newton_iterations():
+    """``SOLVER`` passes (one-iteration solves repeated with no while loop, the sub-step's warm
+    start kept for the next sub-step) reproduce the looped solver with as many iterations on one
+    contact solve where the agent overlaps both boxes of the T (gym-pusht seed 247's start); a bad
+    setting is named. (Where passes change the result, over many sub-steps in jams, is measured by
+    benchmarks/pusht_onestep.py: docs/RESULTS.md "MJX solver limits".)"""
+    saved = phys.SOLVER["pymunk"]
+    block = jnp.array([201.25255, 330.45135, 0.6228964])  # seed 247 after gym-pusht's reset step
+    agent = jnp.array([174.0, 353.0])
+    out = {}
+    try:
+        for sol in ((2, 1, 1), (1, 1, 2)):
+            phys.set_solver("pymunk", *sol)
+            mx = phys.pusht_model("pymunk")[1]
+            solve = jax.jit(lambda p, v, m=mx: phys._solve(m, phys.make_data(block, p, "pymunk"), p, v))
+            d = solve(agent, jnp.zeros(2))
+            out[sol] = (np.asarray(d.qvel[2:5]), np.asarray(d.qacc_warmstart))
+    finally:
+        phys.set_solver("pymunk", *saved)
+    vel = {k: v[0] / phys.PX for k, v in out.items()}  # px/s (angular: rad/s / PX, only compared)
+    assert np.abs(vel[(2, 1, 1)][:2]).max() > 5.0  # the overlap pushes the T out (18 px/s)
+    np.testing.assert_allclose(vel[(1, 1, 2)], vel[(2, 1, 1)], rtol=1e-4, atol=1e-2)
+    np.testing.assert_array_equal(out[(1, 1, 2)][1], out[(2, 1, 1)][1])  # the warm start is kept
+    assert phys.parse_solver("1,1") == (1, 1, 1) and phys.parse_solver("1,1,2") == (1, 1, 2)
+    with pytest.raises(ValueError, match=r"PushT solver '1': expected ITERATIONS,LS_ITERATIONS\[,PASSES\]"):
+        phys.parse_solver("1")
+    with pytest.raises(ValueError, match=r"passes > 1 needs dynamics 'pymunk' and iterations 1"):
+        phys.set_solver("quasistatic", 1, 1, 2)
+    assert phys.SOLVER["pymunk"] == saved
