@@ -163,16 +163,19 @@ def test_limits_from_spec_admit_the_documented_request_and_refuse_heavy_structur
 
 
 def test_bounded_decode_stops_early():
-    """A 2M-element nested list is refused after ~max_items elements: far faster than decoding it."""
-    frame = msgpack.packb(np.zeros((24, 96, 96, 3), np.uint8).tolist())
-    t0 = time.perf_counter()
-    msgpack.unpackb(frame)
-    full = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    with pytest.raises(ValueError, match="list elements"):
-        unpack_limited(frame, FrameLimits(max_items=10_000))
-    assert time.perf_counter() - t0 < full / 4
+    """A 2M-element nested list is refused after ~max_items elements, before the decoder reads the rest.
 
+    Everything after the first 10 % of the frame (~60k elements) is replaced by a byte msgpack never uses (0xc1):
+    a decoder that read the whole frame would fail on it with FormatError; the bounded one must stop first, with the
+    budget error.
+    """
+    frame = msgpack.packb(np.zeros((24, 96, 96, 3), np.uint8).tolist())
+    with pytest.raises(msgpack.FormatError):
+        msgpack.unpackb(frame[: len(frame) // 10] + b"\xc1" * 64)
+    with pytest.raises(ValueError, match="list elements"):
+        unpack_limited(frame[: len(frame) // 10] + b"\xc1" * 64, FrameLimits(max_items=10_000))
+    with pytest.raises(ValueError, match="list elements"):  # the intact frame too
+        unpack_limited(frame, FrameLimits(max_items=10_000))
 
 # ----------------------------------------------------------------------------------------------- 1. stall frames
 
