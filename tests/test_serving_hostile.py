@@ -177,6 +177,7 @@ def test_bounded_decode_stops_early():
     with pytest.raises(ValueError, match="list elements"):  # the intact frame too
         unpack_limited(frame, FrameLimits(max_items=10_000))
 
+
 # ----------------------------------------------------------------------------------------------- 1. stall frames
 
 
