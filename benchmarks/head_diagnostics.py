@@ -15,7 +15,11 @@ Prints, on held-out (video) and training (actions) windows:
 6. the action aggregator's liveness: how many ``conv_0`` units fire (pre-activation > 0) for some
    token of some window, and the fraction of its pre-activations that are positive (with the
    official ReLU, 0 units = a dead action path: docs/FIDELITY.md "Dead aggregator"). Without
-   ``--data`` it runs alone, on random latent windows of the model's input spec.
+   ``--data`` it runs alone, on random latent windows of the model's input spec;
+7. the policy's sampled action chunks (the config's sampler, teacher-forced on recorded history
+   frames) against the recorded actions, in env units, beside holding the agent still (the
+   current agent position as every target), on train and held-out windows. A policy whose chunks
+   miss by more than holding still does not fit its own demonstrations, whatever its loss says.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from uva_jax.evaluation.heldout import heldout_windows, load_checkpoint  # noqa: E402
@@ -61,11 +66,15 @@ def main() -> int:
     def batch_of(split: str) -> dict:
         w, _ = heldout_windows(args.data, split, ld.spec, n, 0)
         acts = ld.action_normalizer.normalize(w["actions"]) if ld.action_normalizer else w["actions"]
-        return {
+        out = {
             "history_frames": jnp.asarray(w["history_frames"]),
             "future_frames": jnp.asarray(w["future_frames"]),
             "actions": jnp.asarray(acts, jnp.float32),
         }
+        raw[split] = w
+        return out
+
+    raw: dict[str, dict] = {}
 
     cfg_split = "val"
     val = batch_of(cfg_split)
@@ -118,7 +127,26 @@ def main() -> int:
         sp = diagnostics.aggregator_spread(m, p_, tr)
         print(f"  {name:>7}: history tokens {sp['history']:.3f}, Z {sp['z']:.3f}, aggregator {sp['aggregator']:.3f}")
     liveness(m, params, tr, f"{n} train windows")
+    chunk_errors(m, params, ld.action_normalizer, {"train": tr, cfg_split: val}, raw)
     return 0
+
+
+def chunk_errors(m, params, normalizer, batches: dict, raw: dict) -> None:
+    """7.: sampled chunks vs the recorded actions and vs holding still, env units, per chunk index."""
+    sample = jax.jit(m.sample_actions)
+    print("sampled chunks vs the recorded actions (RMS over windows, env units; per action of the chunk)")
+    for split, b in batches.items():
+        a = sample(params, {"history_frames": b["history_frames"]}, jax.random.key(2))
+        a = normalizer.unnormalize(np.asarray(a)) if normalizer else np.asarray(a)
+        truth = np.asarray(raw[split]["actions"], np.float64)
+        err = np.sqrt(np.mean(np.sum((a - truth) ** 2, -1), 0))
+        row = f"  {split:>5}: policy " + " ".join(f"{e:6.1f}" for e in err)
+        if raw[split].get("agent_pos") is not None:
+            hold = np.asarray(raw[split]["agent_pos"], np.float64)[:, -1:, :]
+            row += " | holding still " + " ".join(
+                f"{e:6.1f}" for e in np.sqrt(np.mean(np.sum((hold - truth) ** 2, -1), 0))
+            )
+        print(row)
 
 
 def liveness(m, params, batch, what: str) -> None:
