@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from uva_jax.evaluation.heldout import heldout_windows, load_checkpoint  # noqa: E402
+from uva_jax.evaluation.heldout import heldout_windows, history_obs, load_checkpoint  # noqa: E402
 from uva_jax.models import diffusion as gd  # noqa: E402
 from uva_jax.training import diagnostics  # noqa: E402
 
@@ -67,7 +67,7 @@ def main() -> int:
         w, _ = heldout_windows(args.data, split, ld.spec, n, 0)
         acts = ld.action_normalizer.normalize(w["actions"]) if ld.action_normalizer else w["actions"]
         out = {
-            "history_frames": jnp.asarray(w["history_frames"]),
+            **{k: jnp.asarray(v) for k, v in history_obs(ld, w).items()},
             "future_frames": jnp.asarray(w["future_frames"]),
             "actions": jnp.asarray(acts, jnp.float32),
         }
@@ -136,7 +136,7 @@ def chunk_errors(m, params, normalizer, batches: dict, raw: dict) -> None:
     sample = jax.jit(m.sample_actions)
     print("sampled chunks vs the recorded actions (RMS over windows, env units; per action of the chunk)")
     for split, b in batches.items():
-        a = sample(params, {"history_frames": b["history_frames"]}, jax.random.key(2))
+        a = sample(params, {k: b[k] for k in ("history_frames", "agent_pos") if k in b}, jax.random.key(2))
         a = normalizer.unnormalize(np.asarray(a)) if normalizer else np.asarray(a)
         truth = np.asarray(raw[split]["actions"], np.float64)
         err = np.sqrt(np.mean(np.sum((a - truth) ** 2, -1), 0))

@@ -123,12 +123,14 @@ def model(**kw) -> mlc.ConfigDict:
         predict_video=True,
         action_agg_pool=4,
         action_agg_act="relu",  # the official conv_fc; docs/FIDELITY.md "Dead aggregator"
+        action_agg_init="torch",  # the official (PyTorch defaults); "he": docs/FIDELITY.md "Aggregator init"
         text_dim=0,
         text_tokens=64,
         label_drop_prob=0.1,
         proprio_dim=0,
         proprio_steps=0,
         proprio_pred_dim=0,
+        agent_pos_dim=0,  # 2: the agent's xy per history frame as an input (docs/FIDELITY.md "Agent position input")
         use_history_action=False,
         n_history_actions=16,
         history_action_mask_ratio=0.5,

@@ -5,6 +5,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from conftest import ROOT, make_batch, tiny_model_config
 
 from uva_jax.configs_io import load_config, model_config
@@ -125,3 +126,64 @@ def test_umi_training_from_a_dataset_says_what_is_missing(tmp_path):
     cfg.data.path = str(tmp_path / "nowhere")
     with pytest.raises(NotImplementedError, match="proprio_target"):
         build_inputs(cfg, model_config(cfg), global_batch=2, seed=0)
+
+
+def test_agent_pos_is_an_input_of_real_histories_only():
+    """``model.agent_pos_dim``: the history frames' agent positions, one channel-wise stream; hidden
+    (the history's fake latent) where the history is (inverse dynamics)."""
+    cfg = tiny_model_config(agent_pos_dim=2)
+    model = UVA(cfg)
+    params = model.init(jax.random.key(0))
+    assert params["trunk"]["proj_cond_x_layer"]["kernel"].shape[0] == 4 * cfg.trunk.width
+    batch = make_batch(cfg, jax.random.key(1), frames=False)
+    batch["agent_pos"] = jax.random.uniform(jax.random.key(2), (2, cfg.n_history, 2), minval=-1, maxval=1)
+    moved = dict(batch, agent_pos=-batch["agent_pos"])
+    for mode, sees in (("policy", True), ("video", True), ("inverse_dynamics", False)):
+        f = jax.jit(functools.partial(model.features, mode=mode))
+        diff = float(jnp.abs(f(params, batch, jax.random.key(3)) - f(params, moved, jax.random.key(3))).max())
+        assert (diff > 1e-6) == sees, (mode, diff)
+    loss, _ = jax.jit(model.compute_loss)(params, batch, jax.random.key(4))
+    assert np.isfinite(float(loss))
+    # inverse dynamics reads the future frames only; the policy must be given the positions
+    obs = {"history_moments": batch["history_moments"]}
+    fut = jax.random.uniform(jax.random.key(5), (2, cfg.n_future, cfg.image_size, cfg.image_size, 3))
+    assert model.infer_actions_from_video(params, fut, jax.random.key(6), num_steps=2).shape == (2, cfg.n_actions, 2)
+    with pytest.raises(ValueError, match="agent_pos"):
+        model.sample_actions(params, obs, jax.random.key(6), num_steps=2)
+
+
+def test_policy_normalises_agent_pos_and_picks_the_history_rows():
+    from conftest import perturb_heads
+
+    from uva_jax.data.transforms import MinMaxNormalizer
+    from uva_jax.serving.policy import Policy
+
+    cfg = tiny_model_config(agent_pos_dim=2)
+    model = UVA(cfg)
+    params = perturb_heads(model.init(jax.random.key(0)), jax.random.key(1))
+    norm = MinMaxNormalizer.from_min_max([0.0, 0.0], [512.0, 512.0])
+    with pytest.raises(ValueError, match="agent_pos"):
+        Policy(model, params, {"action": norm.to_dict()}, n_obs_steps=4, frame_stride=2, frame_offset=1)
+    pol = Policy(
+        model, params, {"action": norm.to_dict(), "agent_pos": norm.to_dict()}, n_obs_steps=4, frame_stride=2,
+        frame_offset=1,
+    )  # fmt: skip
+    px = np.random.default_rng(0).integers(0, 256, (2, 4, 32, 32, 3), dtype=np.uint8)
+    pos = np.random.default_rng(1).uniform(0, 512, (2, 4, 2)).astype(np.float32)
+    a = pol.infer({"pixels": px, "agent_pos": pos}, key=3)["actions"]
+    # the same as the model on the normalised positions of history frames {1, 3}
+    sample = jax.jit(lambda p, o, k: model.sample_actions(p, o, k))
+    ref = sample(
+        params, {"history_frames": px[:, [1, 3]], "agent_pos": norm.normalize(pos[:, [1, 3]])}, jax.random.key(3)
+    )
+    np.testing.assert_allclose(norm.normalize(a), np.asarray(ref), atol=1e-5)
+    # rows already picked give the same; other rows do not matter; the positions do
+    b = pol.infer({"pixels": px, "agent_pos": pos[:, [1, 3]]}, key=3)["actions"]
+    np.testing.assert_allclose(a, b, atol=1e-3)
+    other = pos.copy()
+    other[:, [0, 2]] = 0.0
+    np.testing.assert_allclose(a, pol.infer({"pixels": px, "agent_pos": other}, key=3)["actions"], atol=1e-3)
+    assert np.abs(a - pol.infer({"pixels": px, "agent_pos": 512.0 - pos}, key=3)["actions"]).max() > 1e-2
+    with pytest.raises(ValueError, match="agent_pos"):
+        pol.infer({"pixels": px}, key=3)
+    assert pol.metadata["inputs"]["agent_pos"]["shape"] == ["B", 2, 2]

@@ -150,6 +150,10 @@ class UVAConfig:
     # from-scratch run can kill every conv unit (docs/FIDELITY.md "Dead aggregator"), after which the
     # action head's condition is a constant and no action-loss gradient reaches the trunk.
     action_agg_act: str = "relu"
+    # The aggregator's init: "torch" (official, PyTorch's defaults) or "he" (variance-preserving
+    # weights, zero biases: the condition varies across windows from the first step; docs/FIDELITY.md
+    # "Aggregator init").
+    action_agg_init: str = "torch"
     # Optional inputs (all off for PushT).
     text_dim: int = 0  # 512 for CLIP ViT-B/32 text features; 0 disables language tokens
     text_tokens: int = 64
@@ -157,6 +161,11 @@ class UVAConfig:
     proprio_dim: int = 0  # proprioception input width (UMI: 16); 0 disables
     proprio_steps: int = 0  # proprioception time steps given to the model
     proprio_pred_dim: int = 0  # extra diffusion head predicting proprioception (UMI: 6); 0 disables
+    # The env's low-dim observation of each history frame (PushT: the agent's xy, normalised as the
+    # loader normalises it), projected and concatenated channel-wise with that frame's tokens. Not in
+    # the official PushT model (images only; 0 keeps it so); Diffusion Policy's PushT-image policy
+    # reads it (docs/FIDELITY.md "Agent position input").
+    agent_pos_dim: int = 0
     use_history_action: bool = False
     n_history_actions: int = 16
     history_action_mask_ratio: float = 0.5
@@ -222,6 +231,8 @@ class UVAConfig:
             k += 1
         if self.proprio_dim:
             k += 1
+        if self.agent_pos_dim:
+            k += 1
         return k
 
     def validate(self) -> None:
@@ -239,6 +250,8 @@ class UVAConfig:
             err("n_history", f"{self.n_history} history frames cannot be aligned to {self.n_future} future frames")
         if self.action_agg_act not in AGG_ACTIVATIONS:
             err("action_agg_act", f"{self.action_agg_act!r} is not one of {', '.join(AGG_ACTIVATIONS)}")
+        if self.action_agg_init not in ("torch", "he"):
+            err("action_agg_init", f"{self.action_agg_init!r} is not one of torch, he")
         if self.grid % self.action_agg_pool:
             err("action_agg_pool", f"token grid {self.grid} not divisible by pool {self.action_agg_pool}")
         if self.trunk.width % self.trunk.num_heads:
@@ -247,6 +260,8 @@ class UVAConfig:
             err("vae.norm_groups", f"ch {self.vae.ch} not divisible by {self.vae.norm_groups} groups")
         if self.proprio_dim and (self.proprio_steps <= 0 or self.seq_len % self.proprio_steps):
             err("proprio_steps", f"must divide seq_len {self.seq_len} (got {self.proprio_steps})")
+        if self.agent_pos_dim < 0:
+            err("agent_pos_dim", f"must be >= 0, got {self.agent_pos_dim}")
         if self.use_history_action and self.seq_len % self.n_history_actions:
             err("n_history_actions", f"must divide seq_len {self.seq_len}")
         if not self.modes:

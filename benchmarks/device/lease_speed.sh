@@ -97,6 +97,8 @@ stage() {
       run env50_p112 90 $ET --solver 1,1,2 --json "$D/env50_p112.json"
       run env50_p21 90 $ET --solver 2,1 --json "$D/env50_p21.json"
       run env50_p113 90 $ET --solver 1,1,3 --json "$D/env50_p113.json" ;;
+    env_p112) run env50_p112 90 python benchmarks/env_throughput.py --sizes 50 --steps 30 --gym-steps 0 --dynamics pymunk \
+      --solver 1,1,2 --json "$D/env50_p112.json" ;;
     eval50_p112) run eval50_p112 220 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
       --steps 100 --policies streaming --warm 2 --dynamics pymunk --solver 1,1,2 --compilation-cache "$CACHE" \
       --json "$D/eval_speed_p112.json" ;;

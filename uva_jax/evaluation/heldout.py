@@ -68,6 +68,24 @@ def with_video_x0_clip(ld: Loaded, x0_clip: float) -> Loaded:
     return dataclasses.replace(ld, model=type(ld.model)(cfg))
 
 
+def history_obs(ld: Loaded, w: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The model's observation of stacked windows: ``history_frames``, plus ``agent_pos`` normalised
+    with the checkpoint's normalizer when the model reads it (``model.agent_pos_dim``)."""
+    from uva_jax.data.transforms import as_normalizer
+
+    obs = {"history_frames": w["history_frames"]}
+    cfg = ld.model.config
+    if getattr(cfg, "agent_pos_dim", 0):
+        norm = (ld.meta.get("normalizers") or {}).get("agent_pos")
+        if norm is None or "agent_pos" not in w:
+            raise ValueError(
+                "the model reads agent_pos: the checkpoint needs an 'agent_pos' normalizer and the dataset an "
+                f"agent_pos field (normalizer: {norm is not None}, windows: {'agent_pos' in w})"
+            )
+        obs["agent_pos"] = as_normalizer(norm).normalize(np.asarray(w["agent_pos"], np.float32)).astype(np.float32)
+    return obs
+
+
 def resolve_split(ld: Loaded, data: str | None, split: str | None) -> tuple[str, str]:
     """The dataset and split to evaluate on: as given, else the checkpoint config's."""
     data = data or ld.data_cfg.get("path")

@@ -28,15 +28,21 @@ def uva_policy(
     frame_stride: int,
     frame_offset: int,
     num_steps: int | str | None = None,
+    agent_pos_normalizer: Any | None = None,
 ) -> Policy:
-    """``(params, obs_history, key) -> actions (N, n_actions, 2)`` in env units."""
+    """``(params, obs_history, key) -> actions (N, n_actions, 2)`` in env units (a model with
+    ``agent_pos_dim`` also reads ``obs_history["agent_pos"]`` at its history frames, normalised here)."""
     cfg = model.config
+    if cfg.agent_pos_dim and agent_pos_normalizer is None:
+        raise ValueError("uva_policy: the model observes agent_pos but no 'agent_pos' normalizer was given")
     idx = history_indices(n_obs_steps, cfg.n_history, frame_stride, frame_offset)
-    sample = jax.jit(lambda p, f, k: model.sample_actions(p, {"history_frames": f}, k, num_steps=num_steps))
+    sample = jax.jit(lambda p, o, k: model.sample_actions(p, o, k, num_steps=num_steps))
 
     def policy(params, obs_history, key):
-        frames = np.asarray(obs_history["pixels"])[:, idx]
-        a = np.asarray(sample(params, frames, key))
+        obs = {"history_frames": np.asarray(obs_history["pixels"])[:, idx]}
+        if cfg.agent_pos_dim:
+            obs["agent_pos"] = agent_pos_normalizer.normalize(np.asarray(obs_history["agent_pos"])[:, idx])
+        a = np.asarray(sample(params, obs, key))
         return action_normalizer.unnormalize(a)
 
     return policy
@@ -120,6 +126,7 @@ def rollout_evaluator(
                 frame_stride=int(data_cfg["frame_stride"]),
                 frame_offset=int(data_cfg["frame_offset"]),
                 num_steps=num_steps,
+                agent_pos_normalizer=normalizers.get("agent_pos"),
             )
         cache[id(normalizers)] = (normalizers, pol)  # the normalizers kept alive: their id stays theirs
         res = evaluate(backend, pol, params, init, jax.random.key(step), seeds=seeds, goals=goals, config=rc)

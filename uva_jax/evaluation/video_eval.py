@@ -185,6 +185,7 @@ def evaluate_video(
     data, split = heldout.resolve_split(ld, data, split)
     w, info = heldout.heldout_windows(data, split, ld.spec, clips, seed)
     hist, real = w["history_frames"], w["future_frames"]
+    obs = heldout.history_obs(ld, w)
     n = len(real)
     size = tuple(real.shape[2:4])
     key = jax.random.key(seed)
@@ -195,14 +196,19 @@ def evaluate_video(
     preds: dict[int, np.ndarray] = {}
     for k_iters in iters:
         gen = jax.jit(
-            lambda p, h, k, K=int(k_iters): to_uint8_frames(
-                model.generate_video(p, {"history_frames": h}, k, num_iters=K, num_steps=num_steps)["frames"], size
+            lambda p, k, *o, K=int(k_iters): to_uint8_frames(
+                model.generate_video(p, dict(zip(obs, o)), k, num_iters=K, num_steps=num_steps)["frames"], size
             )
         )
         t0 = time.perf_counter()
         # the same keys for every K: fold_in(key, batch index)
         preds[int(k_iters)] = heldout.batched(
-            functools.partial(gen, ld.params), (hist,), bsz, key, desc=f"generate K={k_iters}", progress=progress
+            lambda *a, g=gen: g(ld.params, a[-1], *a[:-1]),
+            tuple(obs.values()),
+            bsz,
+            key,
+            desc=f"generate K={k_iters}",
+            progress=progress,
         )
         timings[f"generate_K{k_iters}_s"] = round(time.perf_counter() - t0, 2)
 

@@ -27,30 +27,60 @@ ACTIVATIONS = {
 }
 
 
+INITS = ("torch", "he")
+
+
+def _he(gain: float):
+    return nnx.initializers.variance_scaling(gain, "fan_in", "truncated_normal")
+
+
 class ActionAggregator(nnx.Module):
     def __init__(
-        self, dim: int, grid: int, n_frames: int, n_actions: int, pool: int, *, act: str = "relu", rngs: nnx.Rngs
+        self,
+        dim: int,
+        grid: int,
+        n_frames: int,
+        n_actions: int,
+        pool: int,
+        *,
+        act: str = "relu",
+        init: str = "torch",
+        rngs: nnx.Rngs,
     ):
         if act not in ACTIVATIONS:
             raise ValueError(f"ActionAggregator: act {act!r} is not one of {', '.join(ACTIVATIONS)}")
+        if init not in INITS:
+            raise ValueError(f"ActionAggregator: init {init!r} is not one of {', '.join(INITS)}")
         self.act_name = act
         self.grid = grid
         self.pool = pool
         self.n_frames = n_frames
+
+        def linear(din: int, dout: int, gain: float) -> nnx.Linear:
+            if init == "torch":
+                return torch_linear(din, dout, rngs=rngs)
+            return nnx.Linear(din, dout, kernel_init=_he(gain), bias_init=nnx.initializers.zeros, rngs=rngs)
+
+        # "torch" (official): PyTorch's defaults, U(+-1/sqrt(fan_in)) weights and biases. Each layer
+        # scales its input's variance by 1/3 and adds a bias of about its output's size, so after
+        # the six layers the condition barely varies across windows at init (docs/FIDELITY.md
+        # "Aggregator init"). "he": variance-preserving weights (gain 2 before a ReLU, 1 elsewhere),
+        # zero biases.
+        torch_conv = init == "torch"
         self.conv_0 = nnx.Conv(
             dim,
             dim,
             kernel_size=(3, 3),
             padding="SAME",
-            kernel_init=torch_default_kernel_init,
-            bias_init=torch_default_bias_init(dim * 9),
+            kernel_init=torch_default_kernel_init if torch_conv else _he(2.0),
+            bias_init=torch_default_bias_init(dim * 9) if torch_conv else nnx.initializers.zeros,
             rngs=rngs,
         )
-        self.fc_0 = torch_linear(dim * pool * pool, dim, rngs=rngs)
-        self.fc_2 = torch_linear(dim, dim, rngs=rngs)
-        self.interpolate = torch_linear(n_frames, n_actions, rngs=rngs)
-        self.refine_0 = torch_linear(dim, dim, rngs=rngs)
-        self.refine_2 = torch_linear(dim, dim, rngs=rngs)
+        self.fc_0 = linear(dim * pool * pool, dim, 2.0)
+        self.fc_2 = linear(dim, dim, 1.0)
+        self.interpolate = linear(n_frames, n_actions, 1.0)
+        self.refine_0 = linear(dim, dim, 2.0)
+        self.refine_2 = linear(dim, dim, 1.0)
 
     def __call__(self, z: Array) -> Array:
         b, n, d = z.shape

@@ -113,9 +113,9 @@ def obs_spec(cfg: Any) -> dict[str, Field]:
     if getattr(cfg, "use_history_action", False):
         out["history_actions"] = Field(("B", cfg.n_history_actions, d["act_dim"]), "float", "past actions")
     ap = int(getattr(cfg, "agent_pos_dim", 0) or 0)
-    if dp and ap:
+    if ap:  # DP-C, and UVA with model.agent_pos_dim > 0
         out["agent_pos"] = Field(("B", th, ap), "float", "normalised agent position")
-    else:  # the window loader gives it with every PushT window; only DP-C reads it
+    else:  # the window loader gives it with every PushT window; this model does not read it
         out["agent_pos"] = Field(("B", th, "P"), "float", "agent position (not read by this model)", used=False)
     return out
 

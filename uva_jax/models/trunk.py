@@ -12,6 +12,7 @@ prepended on the sequence axis. No token dropping (unlike MAR).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +45,7 @@ class TrunkInputs:
     text: Array | None = None  # (B, text_dim)
     text_drop: Array | None = None  # (B,) True = replace text by the learned null latent (CFG)
     proprio: Array | None = None  # (B, P, proprio_dim)
+    agent_pos: Array | None = None  # (B, Th, agent_pos_dim), normalised; None with a fake history
     history_actions: Array | None = None  # (B, Ah, act_dim)
     history_actions_keep: Array | None = None  # (B, Ah) True = real history action
 
@@ -66,6 +68,8 @@ class Trunk(nnx.Module):
             self.fake_latent_history_action = param((1, d))
         if cfg.proprio_dim:
             self.proprioception_proj_cond = xavier_linear(cfg.proprio_dim, d, rngs=rngs)
+        if cfg.agent_pos_dim:
+            self.agent_pos_proj_cond = xavier_linear(cfg.agent_pos_dim * g, d, rngs=rngs)
         if cfg.text_dim:
             self.fake_latent = param((1, d))
             self.text_proj_cond = xavier_linear(cfg.text_dim, d, rngs=rngs)
@@ -114,6 +118,25 @@ class Trunk(nnx.Module):
         if r > 1:
             history = jnp.repeat(history, r, axis=1)
         return history
+
+    def _agent_pos(self, inp: TrunkInputs, b: int, dtype: Any) -> Array:
+        """(B, Tf, D): each history frame's agent position, aligned to the future slots as its frame
+        tokens are; where the history is fake (inverse dynamics) the history's fake latent."""
+        cfg = self.cfg
+        fake = self.fake_latent_x[...]
+        if inp.agent_pos is None:
+            if not (isinstance(inp.history_real, bool) and not inp.history_real):
+                raise ValueError(
+                    f"config has agent_pos_dim={cfg.agent_pos_dim} but no 'agent_pos' (B, {cfg.n_history}, "
+                    f"{cfg.agent_pos_dim}) was given with a real history"
+                )
+            return jnp.broadcast_to(fake, (b, cfg.n_future, fake.shape[-1])).astype(dtype)
+        ap = inp.agent_pos
+        if ap.shape[1:] != (cfg.n_history, cfg.agent_pos_dim):
+            raise ValueError(f"agent_pos shape {tuple(ap.shape)}, expected (B, {cfg.n_history}, {cfg.agent_pos_dim})")
+        ap = self._align_history(ap.astype(dtype)[:, :, None, :])[:, :, 0]  # (B, Tf, g * agent_pos_dim)
+        ap = self.agent_pos_proj_cond(ap)
+        return _select(inp.history_real, ap, fake)
 
     def _run_blocks(self, blocks: nnx.List, x: Array, key: Array | None) -> Array:
         if key is not None and self.cfg.trunk.dropout_rng == "rbg":
@@ -175,6 +198,9 @@ class Trunk(nnx.Module):
                 raise ValueError(f"config has proprio_dim={cfg.proprio_dim} but the batch has no 'proprio'")
             pr = self.proprioception_proj_cond(inp.proprio.astype(dtype))
             parts.append(jnp.repeat(pr, n // cfg.proprio_steps, axis=1))
+
+        if cfg.agent_pos_dim:
+            parts.append(jnp.repeat(self._agent_pos(inp, b, dtype), s, axis=1))
 
         x = self.proj_cond_x_layer(jnp.concatenate(parts, axis=-1))
         x = x + self._pos(self.temporal_pos_embed, self.spatial_pos_embed)

@@ -50,7 +50,14 @@ class ActionHead(nnx.Module):
     def __init__(self, cfg: UVAConfig, out_dim: int, *, rngs: nnx.Rngs):
         d = cfg.trunk.width
         self.agg = ActionAggregator(
-            d, cfg.grid, cfg.n_future, cfg.n_actions, cfg.action_agg_pool, act=cfg.action_agg_act, rngs=rngs
+            d,
+            cfg.grid,
+            cfg.n_future,
+            cfg.n_actions,
+            cfg.action_agg_pool,
+            act=cfg.action_agg_act,
+            init=cfg.action_agg_init,
+            rngs=rngs,
         )
         self.net = SimpleMLPAdaLN(out_dim, cfg.action_head.width, d, cfg.action_head.depth, rngs=rngs)
 
@@ -195,6 +202,7 @@ class UVA:
             history=history,
             text=data.get("text"),
             proprio=data.get("proprio"),
+            agent_pos=data.get("agent_pos") if self.config.agent_pos_dim else None,
             history_actions=data.get("history_actions"),
             **kw,
         )

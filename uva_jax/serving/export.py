@@ -121,7 +121,9 @@ def export_policy(
     if "action" not in norm:
         raise ValueError(f"normalizers must contain 'action' (got {sorted(norm)})")
     layout = obs_layout(cfg, n_obs_steps=n_obs_steps, frame_stride=frame_stride, frame_offset=frame_offset)
-    program = action_program(model, norm["action"], num_steps=num_steps, temperature=temperature)
+    program = action_program(
+        model, norm["action"], num_steps=num_steps, temperature=temperature, agent_pos_normalizer=norm.get("agent_pos")
+    )
 
     names, treedef, leaves = flatten_params(jax.device_get(params))
     leaves = [np.asarray(x) for x in leaves]

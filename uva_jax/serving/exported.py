@@ -61,7 +61,8 @@ class ObsLayout:
     ``pixels``: uint8 (B, T, H, W, 3) or unbatched (T, H, W, 3) with T = ``n_obs_steps`` (the
     model's frames are ``history_indices`` of it) or T = ``len(history_indices)`` (already picked).
     ``extras``: further float inputs passed to the model as they are, name -> per-example shape
-    (``text`` (text_dim,), ``proprio`` (proprio_steps, proprio_dim)). Other keys are ignored.
+    (``text`` (text_dim,), ``proprio`` (proprio_steps, proprio_dim), ``agent_pos`` (n_history, d) in
+    env units, or (n_obs_steps, d): the ``history_indices`` rows are taken). Other keys are ignored.
     """
 
     n_obs_steps: int
@@ -131,6 +132,8 @@ class ObsLayout:
             if name not in obs:
                 raise ValueError(f"obs is missing {name!r}: expected shape {want_txt} float32 (keys: {sorted(obs)})")
             x = np.asarray(obs[name])
+            if name == "agent_pos" and x.ndim == len(want) and x.shape[-2] == self.n_obs_steps != self.n_history:
+                x = x[..., list(self.history_indices), :]  # every observed step given: pick the model's
             if x.shape != want:
                 raise ValueError(f"obs[{name!r}]: expected shape {want_txt} float32; got shape {_fmt_shape(x.shape)}")
             if not np.issubdtype(x.dtype, np.floating):

@@ -63,6 +63,8 @@ def obs_layout(model_cfg: Any, *, n_obs_steps: int, frame_stride: int, frame_off
         extras.append(("text", (model_cfg.text_dim,)))
     if model_cfg.proprio_dim:
         extras.append(("proprio", (model_cfg.proprio_steps, model_cfg.proprio_dim)))
+    if getattr(model_cfg, "agent_pos_dim", 0):  # env units, one row per model history frame
+        extras.append(("agent_pos", (model_cfg.n_history, model_cfg.agent_pos_dim)))
     return ObsLayout(
         n_obs_steps=int(n_obs_steps),
         history_indices=tuple(int(i) for i in idx),
@@ -73,16 +75,35 @@ def obs_layout(model_cfg: Any, *, n_obs_steps: int, frame_stride: int, frame_off
 
 
 def action_program(
-    model: Any, action_normalizer: MinMaxNormalizer, *, num_steps: int | str | None, temperature: float | None
+    model: Any,
+    action_normalizer: MinMaxNormalizer,
+    *,
+    num_steps: int | str | None,
+    temperature: float | None,
+    agent_pos_normalizer: MinMaxNormalizer | None = None,
 ) -> Callable[[Any, Mapping[str, jax.Array], jax.Array], dict[str, jax.Array]]:
     """``(params, obs, key) -> {"actions": env units}``: ``UVA.sample_actions`` + unnormalisation.
 
-    ``obs`` holds ``history_frames`` (uint8) or ``history_moments`` plus the config's extras. This
-    is the function that :class:`Policy`, :class:`StreamingPolicy` and the export all run."""
+    ``obs`` holds ``history_frames`` (uint8) or ``history_moments`` plus the config's extras
+    (``agent_pos`` in env units: normalised here, with ``agent_pos_normalizer``). This is the
+    function that :class:`Policy`, :class:`StreamingPolicy` and the export all run."""
     scale = np.asarray(action_normalizer.scale, np.float32)
     offset = np.asarray(action_normalizer.offset, np.float32)
+    ap_norm = None
+    if getattr(model.config, "agent_pos_dim", 0):
+        if agent_pos_normalizer is None:
+            raise ValueError(
+                f"the model reads agent_pos (agent_pos_dim={model.config.agent_pos_dim}) but the normalizers "
+                "have no 'agent_pos' entry"
+            )
+        ap_norm = (
+            np.asarray(agent_pos_normalizer.scale, np.float32),
+            np.asarray(agent_pos_normalizer.offset, np.float32),
+        )
 
     def program(params: Any, obs: Mapping[str, jax.Array], key: jax.Array) -> dict[str, jax.Array]:
+        if ap_norm is not None:  # MinMaxNormalizer.normalize, on the device
+            obs = {**obs, "agent_pos": obs["agent_pos"].astype(jnp.float32) * ap_norm[0] + ap_norm[1]}
         a = model.sample_actions(params, obs, key, num_steps=num_steps, temperature=temperature)
         # MinMaxNormalizer.unnormalize, on the device
         return {"actions": ((a.astype(jnp.float32) - offset) / scale).astype(jnp.float32)}
@@ -172,7 +193,13 @@ class Policy:
         lowp = cfg.compute_dtype != "float32" or getattr(cfg, "vae_dtype", "float32") != "float32"
         self._cast = jax.jit(cast) if cast is not None and lowp else None
         self.params = params
-        self.program = action_program(self.model, self.action_normalizer, num_steps=num_steps, temperature=temperature)
+        self.program = action_program(
+            self.model,
+            self.action_normalizer,
+            num_steps=num_steps,
+            temperature=temperature,
+            agent_pos_normalizer=self.normalizers.get("agent_pos"),
+        )
         self._compiled: dict[Any, Any] = {}
         self._lock = threading.Lock()  # compile once even when a server calls infer from several threads
         self._calls = 0
@@ -292,7 +319,8 @@ class Policy:
     def runner_policy(self) -> Callable[[Any, Mapping[str, np.ndarray], jax.Array], np.ndarray]:
         """This policy as a runner policy ``(params, obs_history, key) -> actions`` (the runner's
         ``params`` are ignored: this policy's own are used), like ``evaluation.policies.uva_policy``."""
-        return lambda _params, obs_history, key: self.infer({"pixels": obs_history["pixels"]}, key=key)["actions"]
+        keys = ("pixels",) + tuple(name for name, _ in self.layout.extras if name == "agent_pos")
+        return lambda _params, obs_history, key: self.infer({k: obs_history[k] for k in keys}, key=key)["actions"]
 
     @property
     def metadata(self) -> dict[str, Any]:
@@ -488,6 +516,9 @@ class StreamingPolicy:
                 self.reset()
                 for i in range(n_obs):
                     self.push(hist[:, i])
-            return self.infer(key=key)["actions"]
+            extras = {}
+            if any(name == "agent_pos" for name, _ in self.policy.layout.extras):
+                extras["agent_pos"] = np.asarray(obs_history["agent_pos"])
+            return self.infer(extras, key=key)["actions"]
 
         return run

@@ -226,7 +226,7 @@ def _write_samples(setup: Setup, params: Any, batch: Mapping[str, np.ndarray], s
     t = setup.cfg.train
     model = setup.model
     n = min(int(t.get("sample_count", 4)), len(batch["history_frames"]))
-    obs = {k: jnp.asarray(v[:n]) for k, v in batch.items() if k in ("history_frames", "text", "proprio")}
+    obs = {k: jnp.asarray(v[:n]) for k, v in batch.items() if k in ("history_frames", "text", "proprio", "agent_pos")}
     gen = jax.jit(lambda p, o, k: model.generate_video(p, o, k, num_iters=int(t.get("sample_iters", 1))))
     video = gen(params, obs, key)
     frames = video["frames"] if isinstance(video, dict) else video
