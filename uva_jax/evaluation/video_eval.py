@@ -197,7 +197,8 @@ def evaluate_video(
     for k_iters in iters:
         gen = jax.jit(
             lambda p, k, *o, K=int(k_iters): to_uint8_frames(
-                model.generate_video(p, dict(zip(obs, o)), k, num_iters=K, num_steps=num_steps)["frames"], size
+                model.generate_video(p, dict(zip(obs, o, strict=True)), k, num_iters=K, num_steps=num_steps)["frames"],
+                size,
             )
         )
         t0 = time.perf_counter()
