@@ -127,3 +127,26 @@ def test_a_dead_relu_aggregator_is_reported_and_cuts_the_action_path():
     assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g["trunk"])) > 0.0
     with pytest.raises(ValueError, match="action_agg_act"):
         dataclasses.replace(cfg, action_agg_act="tanh").validate()
+
+
+def test_he_aggregator_init_lets_the_condition_vary_across_windows():
+    """The official (PyTorch default) aggregator init passes almost none of Z's variation across
+    windows to the action condition; ``action_agg_init=he`` passes it (docs/FIDELITY.md
+    "Aggregator init"). Same shapes, so the same parameter tree."""
+    spread, shapes = {}, {}
+    for init in ("torch", "he"):
+        cfg = tiny_model_config(action_agg_init=init)
+        model = UVA(cfg)
+        params = model.init(jax.random.key(0))
+        batch = make_batch(cfg, jax.random.key(1), batch=16, frames=False)
+        s = diagnostics.aggregator_spread(model, params, batch)
+        assert s["z"] > 0.5  # the trunk's output varies across windows either way
+        spread[init] = s["aggregator"]
+        shapes[init] = jax.tree.map(jnp.shape, params["action_head"])
+        agg = params["action_head"]["agg"]
+        biases = [agg[n]["bias"] for n in ("conv_0", "fc_0", "fc_2", "interpolate", "refine_0", "refine_2")]
+        assert all(float(jnp.abs(b).max()) == 0.0 for b in biases) == (init == "he")
+    assert spread["torch"] < 0.1 < 0.3 < spread["he"], spread
+    assert shapes["torch"] == shapes["he"]
+    with pytest.raises(ValueError, match="action_agg_init"):
+        tiny_model_config(action_agg_init="xavier")

@@ -1,0 +1,149 @@
+"""What behaviour cloning from the *true state* reaches on a PushT dataset: a ceiling for image
+policies trained on the same demonstrations (docs/RESULTS.md, issue 21).
+
+An MLP (3 x 256, ReLU) maps the current simulator state (agent xy, block xy, block angle as sin /
+cos) to the next ``--horizon`` expert actions, relative to the agent, by MSE on every step of the
+training episodes (Adam 1e-3, batch 256). It then runs closed loop in MJX PushT on the DP test seeds
+from 100000, executing ``--n-action-steps`` actions per call, beside holding the agent still. No
+images, no VAE, no diffusion: if this policy cannot reach a score on some data, an image policy
+trained on the same data is not expected to either.
+
+    python benchmarks/state_oracle.py --data DEMO/data --steps 20000 --episodes 16 [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from uva_jax.data.storage import open_dataset  # noqa: E402
+from uva_jax.envs import samplers  # noqa: E402
+from uva_jax.envs.pusht import make_pusht  # noqa: E402
+from uva_jax.evaluation.backends import MJXBackend  # noqa: E402
+from uva_jax.evaluation.runner import RunnerConfig, constant_policy, evaluate  # noqa: E402
+
+SCALE = 64.0  # px per target unit (actions relative to the agent)
+
+
+def features(state: np.ndarray) -> np.ndarray:
+    s = np.asarray(state, np.float64)
+    return np.concatenate([s[..., :4] / 256.0 - 1.0, np.sin(s[..., 4:5]), np.cos(s[..., 4:5])], -1).astype(np.float32)
+
+
+def dataset(path: str, horizon: int) -> tuple[np.ndarray, np.ndarray, int]:
+    src = open_dataset(path, "train")
+    xs, ys = [], []
+    for i in range(len(src)):
+        ep = src[i]
+        if "state" not in ep or "actions" not in ep:
+            raise ValueError(f"{path}: train episode {i} has no 'state' / 'actions' (keys {sorted(ep)})")
+        st, act = np.asarray(ep["state"], np.float64), np.asarray(ep["actions"], np.float64)
+        t_len = len(act)
+        for t in range(t_len):
+            idx = np.minimum(np.arange(t, t + horizon), t_len - 1)  # the episode's last action repeated
+            xs.append(features(st[t]))
+            ys.append(((act[idx] - st[t, :2]) / SCALE).reshape(-1))
+    return np.stack(xs), np.stack(ys).astype(np.float32), len(src)
+
+
+def mlp_init(key: jax.Array, sizes: list[int]) -> list[tuple[jax.Array, jax.Array]]:
+    out = []
+    for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+        key, k = jax.random.split(key)
+        out.append((jax.random.normal(k, (a, b)) * np.sqrt(2.0 / a), jnp.zeros(b)))
+    return out
+
+
+def mlp(params: list, x: jax.Array) -> jax.Array:
+    for w, b in params[:-1]:
+        x = jax.nn.relu(x @ w + b)
+    w, b = params[-1]
+    return x @ w + b
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True)
+    p.add_argument("--steps", type=int, default=20000)
+    p.add_argument("--horizon", type=int, default=4, help="actions predicted per call")
+    p.add_argument("--n-action-steps", type=int, default=2, help="actions executed per call (the tiny UVA's)")
+    p.add_argument("--episodes", type=int, default=16, help="MJX seeds from 100000")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None)
+    a = p.parse_args()
+    if not 0 < a.n_action_steps <= a.horizon:
+        raise SystemExit(f"--n-action-steps must be in 1..--horizon ({a.horizon}), got {a.n_action_steps}")
+    t0 = time.time()
+    x_np, y_np, n_eps = dataset(a.data, a.horizon)
+    x, y = jnp.asarray(x_np), jnp.asarray(y_np)
+    params = mlp_init(jax.random.key(a.seed), [x.shape[1], 256, 256, 256, y.shape[1]])
+    opt = optax.adam(1e-3)
+    state = opt.init(params)
+
+    @jax.jit
+    def step(params, state, key):
+        i = jax.random.randint(key, (256,), 0, x.shape[0])
+        loss, g = jax.value_and_grad(lambda q: jnp.mean((mlp(q, x[i]) - y[i]) ** 2))(params)
+        upd, state = opt.update(g, state)
+        return optax.apply_updates(params, upd), state, loss
+
+    key, losses = jax.random.key(a.seed + 1), []
+    for s in range(a.steps):
+        key, k = jax.random.split(key)
+        params, state, loss = step(params, state, k)
+        if (s + 1) % max(a.steps // 10, 1) == 0:
+            losses.append((s + 1, float(loss)))
+    train_rms = float(jnp.sqrt(jnp.mean((mlp(params, x) - y) ** 2))) * SCALE
+    hold_rms = float(jnp.sqrt(jnp.mean(y**2))) * SCALE
+    fn = jax.jit(mlp)
+    h = a.horizon
+
+    def policy(_params, obs, _key):
+        st = np.asarray(obs["state"])[:, -1]
+        d = np.asarray(fn(params, jnp.asarray(features(st)))).reshape(len(st), h, 2) * SCALE
+        return st[:, None, :2] + d
+
+    seeds = list(range(100000, 100000 + a.episodes))
+    init = samplers.states_for_seeds(seeds)
+    backend = MJXBackend(make_pusht("pusht"))
+    rc = RunnerConfig(n_obs_steps=1, n_action_steps=a.n_action_steps, max_steps=300, n_video=0, progress=False)
+    res = evaluate(backend, policy, None, init, jax.random.key(0), seeds=seeds, config=rc).summary()
+    hold = evaluate(backend, constant_policy(a.n_action_steps), None, init, jax.random.key(0), seeds=seeds, config=rc)
+    out = {
+        "data": a.data,
+        "train_episodes": n_eps,
+        "train_steps": int(x.shape[0]),
+        "mlp_steps": a.steps,
+        "horizon": h,
+        "n_action_steps": a.n_action_steps,
+        "train_rms_px_per_dim": train_rms,
+        "hold_still_rms_px_per_dim": hold_rms,
+        "loss_curve": losses,
+        "oracle": res,
+        "hold_still": hold.summary(),
+        "device": jax.devices()[0].device_kind,
+        "seconds": round(time.time() - t0, 1),
+    }
+    print(
+        f"{n_eps} train episodes ({x.shape[0]} steps), MLP {a.steps} steps: train RMS {train_rms:.1f} px per dim "
+        f"(holding still {hold_rms:.1f}); {a.episodes} seeds: state oracle {res['mean_score']:.3f} "
+        f"[{res['mean_score_ci95'][0]:.3f}, {res['mean_score_ci95'][1]:.3f}], success {res['success_rate']:.2f}; "
+        f"holding still {hold.mean_score:.3f}  ({out['device']}, {out['seconds']:.0f} s)"
+    )
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
