@@ -3,12 +3,16 @@ policies trained on the same demonstrations (docs/RESULTS.md, issue 21).
 
 An MLP (3 x 256, ReLU) maps the current simulator state (agent xy, block xy, block angle as sin /
 cos) to the next ``--horizon`` expert actions, relative to the agent, by MSE on every step of the
-training episodes (Adam 1e-3, batch 256). It then runs closed loop in MJX PushT on the DP test seeds
+training episodes (Adam 1e-3, batch 256). ``--head ddpm`` makes it a diffusion policy instead (the
+same MLP, wider, predicts the noise of the action chunk given the state and the step; DDPM with
+``--ddpm-steps`` cosine steps, epsilon prediction, ancestral sampling), which can represent the
+expert's multi-modal choices (which contact to push) that MSE averages. ``--width`` / ``--depth`` /
+``--ddpm-steps`` size it like a model's action head. It then runs closed loop in MJX PushT on the DP test seeds
 from 100000, executing ``--n-action-steps`` actions per call, beside holding the agent still. No
 images, no VAE, no diffusion: if this policy cannot reach a score on some data, an image policy
 trained on the same data is not expected to either.
 
-    python benchmarks/state_oracle.py --data DEMO/data --steps 20000 --episodes 16 [--json out.json]
+    python benchmarks/state_oracle.py --data DEMO/data --steps 20000 --episodes 16 [--head ddpm] [--json out.json]
 """
 
 from __future__ import annotations
@@ -70,6 +74,49 @@ def mlp(params: list, x: jax.Array) -> jax.Array:
     return x @ w + b
 
 
+def ddpm_schedule(n: int) -> dict[str, jax.Array]:
+    """Cosine (squaredcos_cap_v2) betas and the arrays ancestral sampling uses."""
+    f = lambda t: np.cos((t / n + 0.008) / 1.008 * np.pi / 2) ** 2  # noqa: E731
+    betas = np.array([min(1 - f(i + 1) / f(i), 0.999) for i in range(n)])
+    ab = np.cumprod(1 - betas)
+    ab_prev = np.concatenate([[1.0], ab[:-1]])
+    arr = dict(betas=betas, ab=ab, ab_prev=ab_prev, post_var=betas * (1 - ab_prev) / (1 - ab))
+    return {k: jnp.asarray(v, jnp.float32) for k, v in arr.items()}
+
+
+def t_embed(t: jax.Array, dim: int = 32) -> jax.Array:
+    freqs = jnp.exp(-np.log(1000.0) * jnp.arange(dim // 2) / (dim // 2))
+    a = t[:, None].astype(jnp.float32) * freqs[None]
+    return jnp.concatenate([jnp.sin(a), jnp.cos(a)], -1)
+
+
+def ddpm_loss(params: list, sch: dict, x: jax.Array, y: jax.Array, key: jax.Array) -> jax.Array:
+    kt, kn = jax.random.split(key)
+    t = jax.random.randint(kt, (x.shape[0],), 0, len(sch["ab"]))
+    eps = jax.random.normal(kn, y.shape)
+    ab = sch["ab"][t][:, None]
+    yt = jnp.sqrt(ab) * y + jnp.sqrt(1 - ab) * eps
+    return jnp.mean((mlp(params, jnp.concatenate([yt, x, t_embed(t)], -1)) - eps) ** 2)
+
+
+def ddpm_sample(params: list, sch: dict, x: jax.Array, dim: int, key: jax.Array) -> jax.Array:
+    def body(yt, inp):
+        t, k = inp
+        tt = jnp.full((x.shape[0],), t)
+        eps = mlp(params, jnp.concatenate([yt, x, t_embed(tt)], -1))
+        ab, ab_prev, beta = sch["ab"][t], sch["ab_prev"][t], sch["betas"][t]
+        x0 = jnp.clip((yt - jnp.sqrt(1 - ab) * eps) / jnp.sqrt(ab), -4.0, 4.0)
+        mean = (jnp.sqrt(ab_prev) * beta * x0 + jnp.sqrt(1 - beta) * (1 - ab_prev) * yt) / (1 - ab)
+        noise = jax.random.normal(k, yt.shape) * jnp.sqrt(sch["post_var"][t]) * (t > 0)
+        return mean + noise, None
+
+    k0, k1 = jax.random.split(key)
+    n = len(sch["ab"])
+    ts = jnp.arange(n - 1, -1, -1)
+    y, _ = jax.lax.scan(body, jax.random.normal(k0, (x.shape[0], dim)), (ts, jax.random.split(k1, n)))
+    return y
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True)
@@ -78,6 +125,10 @@ def main() -> int:
     p.add_argument("--n-action-steps", type=int, default=2, help="actions executed per call (the tiny UVA's)")
     p.add_argument("--episodes", type=int, default=16, help="MJX seeds from 100000")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--head", choices=["mse", "ddpm"], default="mse", help="regress the mean action, or diffuse")
+    p.add_argument("--width", type=int, default=0, help="hidden width (0: 256 for mse, 512 for ddpm)")
+    p.add_argument("--depth", type=int, default=3, help="hidden layers")
+    p.add_argument("--ddpm-steps", type=int, default=100, help="diffusion steps (training and sampling)")
     p.add_argument("--json", default=None)
     a = p.parse_args()
     if not 0 < a.n_action_steps <= a.horizon:
@@ -85,14 +136,21 @@ def main() -> int:
     t0 = time.time()
     x_np, y_np, n_eps = dataset(a.data, a.horizon)
     x, y = jnp.asarray(x_np), jnp.asarray(y_np)
-    params = mlp_init(jax.random.key(a.seed), [x.shape[1], 256, 256, 256, y.shape[1]])
-    opt = optax.adam(1e-3)
+    ddpm, sch = a.head == "ddpm", ddpm_schedule(a.ddpm_steps)
+    width = a.width or (512 if ddpm else 256)
+    sizes = [y.shape[1] + x.shape[1] + 32 if ddpm else x.shape[1], *[width] * a.depth, y.shape[1]]
+    params = mlp_init(jax.random.key(a.seed), sizes)
+    opt = optax.adam(1e-3) if not ddpm else optax.adam(optax.cosine_decay_schedule(1e-3, a.steps, 0.05))
     state = opt.init(params)
+
+    def loss_fn(q, xi, yi, k):
+        return ddpm_loss(q, sch, xi, yi, k) if ddpm else jnp.mean((mlp(q, xi) - yi) ** 2)
 
     @jax.jit
     def step(params, state, key):
-        i = jax.random.randint(key, (256,), 0, x.shape[0])
-        loss, g = jax.value_and_grad(lambda q: jnp.mean((mlp(q, x[i]) - y[i]) ** 2))(params)
+        k_i, k_l = jax.random.split(key)
+        i = jax.random.randint(k_i, (256,), 0, x.shape[0])
+        loss, g = jax.value_and_grad(loss_fn)(params, x[i], y[i], k_l)
         upd, state = opt.update(g, state)
         return optax.apply_updates(params, upd), state, loss
 
@@ -102,14 +160,19 @@ def main() -> int:
         params, state, loss = step(params, state, k)
         if (s + 1) % max(a.steps // 10, 1) == 0:
             losses.append((s + 1, float(loss)))
-    train_rms = float(jnp.sqrt(jnp.mean((mlp(params, x) - y) ** 2))) * SCALE
+    if ddpm:  # one sample per training step: how far a draw lands from the expert's action
+        fn = jax.jit(lambda q, xs, k: ddpm_sample(q, sch, xs, y.shape[1], k))
+        pred = fn(params, x, jax.random.key(a.seed + 2))
+    else:
+        fn = jax.jit(lambda q, xs, _k: mlp(q, xs))
+        pred = fn(params, x, None)
+    train_rms = float(jnp.sqrt(jnp.mean((pred - y) ** 2))) * SCALE
     hold_rms = float(jnp.sqrt(jnp.mean(y**2))) * SCALE
-    fn = jax.jit(mlp)
     h = a.horizon
 
-    def policy(_params, obs, _key):
+    def policy(_params, obs, key):
         st = np.asarray(obs["state"])[:, -1]
-        d = np.asarray(fn(params, jnp.asarray(features(st)))).reshape(len(st), h, 2) * SCALE
+        d = np.asarray(fn(params, jnp.asarray(features(st)), key)).reshape(len(st), h, 2) * SCALE
         return st[:, None, :2] + d
 
     seeds = list(range(100000, 100000 + a.episodes))
@@ -123,6 +186,10 @@ def main() -> int:
         "train_episodes": n_eps,
         "train_steps": int(x.shape[0]),
         "mlp_steps": a.steps,
+        "head": a.head,
+        "width": width,
+        "depth": a.depth,
+        "ddpm_steps": a.ddpm_steps if ddpm else None,
         "horizon": h,
         "n_action_steps": a.n_action_steps,
         "train_rms_px_per_dim": train_rms,
@@ -134,7 +201,8 @@ def main() -> int:
         "seconds": round(time.time() - t0, 1),
     }
     print(
-        f"{n_eps} train episodes ({x.shape[0]} steps), MLP {a.steps} steps: train RMS {train_rms:.1f} px per dim "
+        f"{n_eps} train episodes ({x.shape[0]} steps), {a.head} MLP {a.steps} steps: "
+        f"train RMS {train_rms:.1f} px per dim "
         f"(holding still {hold_rms:.1f}); {a.episodes} seeds: state oracle {res['mean_score']:.3f} "
         f"[{res['mean_score_ci95'][0]:.3f}, {res['mean_score_ci95'][1]:.3f}], success {res['success_rate']:.2f}; "
         f"holding still {hold.mean_score:.3f}  ({out['device']}, {out['seconds']:.0f} s)"

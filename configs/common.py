@@ -174,6 +174,8 @@ def data(**kw) -> mlc.ConfigDict:
         # DP's max_train_episodes: train on a seeded subset of the train split (0 = all episodes)
         max_train_episodes=0,
         train_subset_seed=42,
+        # decoded episodes each loader keeps in memory (LRU; a dataset that fits is decoded once)
+        episode_cache_mb=512.0,
         augment=dict(
             enabled=True,
             crop=91,
@@ -224,6 +226,7 @@ def train(**kw) -> mlc.ConfigDict:
         async_ckpt=True,
         val_every=1000,
         val_batches=2,
+        val_modes=(),  # modes validated (each one compiled program); () = all the model trains
         sample_every=0,
         sample_count=4,
         sample_iters=1,

@@ -192,6 +192,52 @@ def test_window_source_is_thread_safe_and_picklable():
         np.testing.assert_array_equal(a, b)
 
 
+def test_episode_cache_decodes_each_episode_once_within_its_budget(tmp_path):
+    """Shuffled windows of a dataset that fits in ``cache_mb`` decode each episode once (a FIFO of 8
+    decoded one episode per window: 25 ms a batch of the demo's latent-cache windows); over budget
+    the least recently used go, never below MIN_CACHED_EPISODES; the windows are the same."""
+    from uva_jax.data.latent_cache import CachedEpisodes, LatentCache, build_latent_cache
+    from uva_jax.data.loader import MIN_CACHED_EPISODES
+
+    class Counting(list):
+        reads = 0
+
+        def __getitem__(self, i):
+            type(self).reads += 1
+            return list.__getitem__(self, i)
+
+    spec = WindowSpec()
+    eps = [episode(40 + i, seed=i) for i in range(20)]
+    order = np.random.default_rng(0).integers(0, 20 * 20, 2000)
+    ref = _source(eps, spec)
+    ref_windows = [ref[int(i) % len(ref)] for i in order]
+    touched = len({int(ref.index[int(i) % len(ref)][0]) for i in order})
+    assert touched > MIN_CACHED_EPISODES
+    for mb, bounded in ((1.0, False), (0.0, True)):
+        src = _source(Counting(eps), spec)
+        src.cache_bytes = int(mb * (1 << 20))
+        Counting.reads = 0  # (the source read every episode's length once)
+        got = [src[int(i) % len(src)] for i in order]
+        if bounded:
+            assert Counting.reads > 100 and len(src._cache) == MIN_CACHED_EPISODES
+        else:
+            assert Counting.reads == touched, (Counting.reads, touched)
+        for a, b in zip(ref_windows, got, strict=True):
+            np.testing.assert_array_equal(a["actions"], b["actions"])
+            np.testing.assert_array_equal(a["future_frames"], b["future_frames"])
+    # latent-cache episodes: the dataset's episode (its frames the costly part) is decoded once
+    build_latent_cache(eps[:3], lambda f: np.zeros((len(f), 2, 2, 4), np.float32), tmp_path, variants=0,
+                       augment=AugmentConfig(), progress=False)  # fmt: skip
+    Counting.reads = 0
+    cached = CachedEpisodes(Counting(eps[:3]), LatentCache(tmp_path))
+    for _ in range(4):
+        for i in range(3):
+            ep = cached[i]
+            assert "frames" not in ep and ep["moments"].shape == (1, 40 + i, 2, 2, 4)
+            np.testing.assert_array_equal(ep["actions"], eps[i]["actions"])
+    assert Counting.reads == 3
+
+
 def test_host_shards_together_are_the_single_process_batches():
     """Hosts' local batches side by side (process order) equal one process's global batch,
     augmentation included, so training does not depend on the number of processes."""

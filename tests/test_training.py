@@ -351,3 +351,17 @@ def test_observability_val_samples_rollouts_and_grad_accum(tiny_dataset, tmp_pat
     ev_rec = [r for r in recs if r["split"] == "eval"]
     assert ev_rec and 0.0 <= ev_rec[0]["mean_score"] <= 1.0
     assert list((tmp_path / "wd" / "samples").glob("step_*.gif"))
+
+
+def test_val_modes_pick_the_validated_programs():
+    """``train.val_modes``: the modes validated (each one compiled program); empty = all the model
+    trains; a comma list from the CLI works; a mode the model does not train is refused by name."""
+    from uva_jax.configs_io import load_config
+    from uva_jax.training.trainer import val_modes
+
+    modes = ("policy", "video", "forward_dynamics", "inverse_dynamics", "policy_planner")
+    assert val_modes(load_config("configs/uva_pusht.py:tiny", []), modes) == modes
+    cfg = load_config("configs/uva_pusht.py:tiny", ["train.val_modes=policy,video"])
+    assert val_modes(cfg, modes) == ("policy", "video")
+    with pytest.raises(ValueError, match=r"train.val_modes: \['planner'\]"):
+        val_modes(load_config("configs/uva_pusht.py:tiny", ["train.val_modes=planner"]), modes)

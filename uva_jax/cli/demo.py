@@ -113,6 +113,7 @@ def train_uva(
         "train.tensorboard=False",
         "train.log_every=100",
         "train.optim.warmup_steps=200",
+        "train.val_modes=policy",  # the report's conditioning gap; each more mode is one more compile
     ]
     if cache:
         ov.append(f"data.latent_cache={cache['train']}")

@@ -112,12 +112,22 @@ class CachedEpisodes:
         self.rng = np.random.default_rng(seed)
         if hasattr(episodes, "lengths"):
             self.lengths = list(episodes.lengths)
+        # each episode's fields other than its frames (actions, states: small), decoded once: the
+        # frames the cache replaces are the costly part of a decode and are never needed again
+        self._fields: dict[int, dict[str, Any]] = {}
+
+    def __getstate__(self) -> dict[str, Any]:  # worker processes decode their own
+        return {**self.__dict__, "_fields": {}}
 
     def __len__(self) -> int:
         return len(self.episodes)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        ep = {k: v for k, v in self.episodes[i].items() if k != "frames"}
+        fields = self._fields.get(i)
+        if fields is None:
+            fields = {k: v for k, v in self.episodes[i].items() if k != "frames"}
+            self._fields[i] = fields
+        ep = dict(fields)
         mom = self.cache[i]
         ep["moments"] = mom
         ep.setdefault("length", mom.shape[1])

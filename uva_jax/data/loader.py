@@ -22,6 +22,9 @@ from uva_jax.data.text_features import episode_text
 from uva_jax.data.transforms import AugmentConfig, MinMaxNormalizer, augment_clip
 from uva_jax.data.windows import WindowSpec, extract_window, window_starts
 
+DEFAULT_CACHE_MB = 512.0  # data.episode_cache_mb
+MIN_CACHED_EPISODES = 8
+
 
 @dataclasses.dataclass(frozen=True)
 class LoaderConfig:
@@ -46,24 +49,29 @@ class WindowSource:
         normalizers: Mapping[str, MinMaxNormalizer],
         act_dim: int,
         text_features: Mapping[str, np.ndarray] | None = None,
+        cache_mb: float = DEFAULT_CACHE_MB,
     ):
         self.episodes = episodes
         self.spec = spec
         self.normalizers = dict(normalizers)
         self.act_dim = act_dim
         self.text_features = text_features  # {instruction: feature}: windows get ``text``
+        # decoded episodes kept (least recently used out first) up to this many bytes; at least
+        # MIN_CACHED_EPISODES stay whatever their size (a window's neighbours share the decode)
+        self.cache_bytes = int(float(cache_mb) * (1 << 20))
         if hasattr(episodes, "lengths"):
             lengths = list(episodes.lengths)
         else:
             lengths = [_length(episodes[i]) for i in range(len(episodes))]
         self.index = window_starts(lengths, spec)
-        self._cache: dict[int, Any] = {}
+        self._cache: dict[int, Any] = {}  # insertion order = recency (re-inserted on a hit)
+        self._sizes: dict[int, int] = {}
         self._lock = threading.Lock()  # grain's prefetch threads read windows concurrently
 
     def __getstate__(self) -> dict[str, Any]:  # worker processes: no lock, no cached episodes
         state = dict(self.__dict__)
         state.pop("_lock", None)
-        state["_cache"] = {}
+        state["_cache"], state["_sizes"] = {}, {}
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -74,16 +82,23 @@ class WindowSource:
         return len(self.index)
 
     def _episode(self, e: int) -> Any:
-        """Episode ``e`` through a small FIFO cache (a window's neighbours share the decode)."""
+        """Episode ``e`` through an LRU cache of ``cache_mb``: shuffled windows of a dataset that fits
+        are decoded once per episode, not once per window."""
         with self._lock:
-            ep = self._cache.get(e)
-        if ep is not None:
-            return ep
+            ep = self._cache.pop(e, None)
+            if ep is not None:
+                self._cache[e] = ep  # most recent last
+                return ep
         ep = self.episodes[e]  # decoded outside the lock: threads decode different episodes at once
+        size = _nbytes(ep)
         with self._lock:
-            while len(self._cache) > 8:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[e] = ep
+            if e not in self._cache:
+                self._cache[e], self._sizes[e] = ep, size
+            total = sum(self._sizes.values())
+            while len(self._cache) > MIN_CACHED_EPISODES and total > self.cache_bytes:
+                old = next(iter(self._cache))
+                self._cache.pop(old)
+                total -= self._sizes.pop(old)
         return ep
 
     def __getitem__(self, i: int) -> dict[str, Any]:
@@ -102,6 +117,13 @@ class WindowSource:
         w["episode_index"] = np.int64(e)
         w["window_start"] = np.int64(start)
         return w
+
+
+def _nbytes(ep: Any) -> int:
+    """Bytes of an episode's arrays (memory-mapped ones count their mapped size)."""
+    if isinstance(ep, Mapping):
+        return sum(_nbytes(v) for v in ep.values())
+    return int(getattr(ep, "nbytes", 0))
 
 
 def _length(ep: Mapping[str, Any]) -> int:

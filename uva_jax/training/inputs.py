@@ -13,7 +13,7 @@ import numpy as np
 from uva_jax.config import UVAConfig
 from uva_jax.data.episodes import DataError
 from uva_jax.data.latent_cache import CachedEpisodes, LatentCache
-from uva_jax.data.loader import LoaderConfig, WindowSource, make_loader
+from uva_jax.data.loader import DEFAULT_CACHE_MB, LoaderConfig, WindowSource, make_loader
 from uva_jax.data.storage import EpisodeSubset, downsample_indices, open_dataset
 from uva_jax.data.text_features import load_text_features
 from uva_jax.data.transforms import AugmentConfig, MinMaxNormalizer
@@ -159,19 +159,26 @@ def build_inputs(cfg: Any, model_cfg: UVAConfig, *, global_batch: int, seed: int
             )
         text = load_text_features(fn, model_cfg.text_dim)
     train_sources, val_sources, weights = [], [], []
+    cache_mb = float(cfg.data.get("episode_cache_mb", DEFAULT_CACHE_MB))
+    if cache_mb < 0:
+        raise ValueError(f"data.episode_cache_mb must be >= 0, got {cache_mb}")
     for path, weight, cache in srcs:
         eps = first if path == srcs[0][0] else open_dataset(path, "train")
         if cache:
             eps = CachedEpisodes(eps, LatentCache(cache), seed=seed)
         eps = select_train_episodes(eps, cfg.data)
-        train_sources.append(WindowSource(eps, spec, norms, act_dim=model_cfg.act_dim, text_features=text))
+        train_sources.append(
+            WindowSource(eps, spec, norms, act_dim=model_cfg.act_dim, text_features=text, cache_mb=cache_mb)
+        )
         weights.append(weight)
         try:
             val = open_dataset(path, cfg.data.get("val_split", "val"))
             if len(val):
                 if cache and cfg.data.get("val_latent_cache", ""):
                     val = CachedEpisodes(val, LatentCache(cfg.data.val_latent_cache), seed=seed)
-                val_sources.append(WindowSource(val, spec, norms, act_dim=model_cfg.act_dim, text_features=text))
+                val_sources.append(
+                    WindowSource(val, spec, norms, act_dim=model_cfg.act_dim, text_features=text, cache_mb=cache_mb)
+                )
         except DataError:
             pass
     n_proc = jax.process_count()

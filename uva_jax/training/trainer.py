@@ -483,15 +483,27 @@ def _evaluate(evaluators: Sequence[Evaluator], step: int, state: TrainState, nor
             writer.write(step, dict(ev(step, params, normalizers)), prefix="eval")
 
 
+def val_modes(cfg: Any, modes: Sequence[str]) -> tuple[str, ...]:
+    """``train.val_modes`` (empty: every mode the model trains), checked against ``modes``. Each
+    validated mode is one more compiled program (~10 s each for ``tiny`` on 2 CPU cores)."""
+    raw = cfg.train.get("val_modes", ()) or ()
+    raw = (raw,) if isinstance(raw, str) else raw
+    want = tuple(m.strip() for r in raw for m in str(r).split(",") if m.strip())  # "policy,video" too
+    bad = [m for m in want if m not in modes]
+    if bad:
+        raise ValueError(f"train.val_modes: {bad} not among the model's training modes {tuple(modes)}")
+    return want or tuple(modes)
+
+
 def _validate(setup: Setup, state: TrainState, val: list[dict[str, np.ndarray]]) -> dict[str, float]:
     """Mean loss per mode on the fixed validation batches (EMA params, no dropout, fixed keys)."""
     model = setup.model
     out: dict[str, float] = {}
     fns = getattr(setup, "_val_fns", None)
-    if fns is None:
+    if fns is None:  # one program per mode, compiled at the first validation
         fns = {
             m: jax.jit(lambda p, b, k, m=m: model.compute_loss(p, b, k, mode=m, train=False)[1])
-            for m in setup.model_cfg.modes
+            for m in val_modes(setup.cfg, setup.model_cfg.modes)
         }
         setup._val_fns = fns
     params = state.full_params()
