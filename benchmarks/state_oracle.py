@@ -3,7 +3,7 @@ policies trained on the same demonstrations (docs/RESULTS.md, issue 21).
 
 An MLP (3 x 256, ReLU) maps the current simulator state (agent xy, block xy, block angle as sin /
 cos) to the next ``--horizon`` expert actions, relative to the agent, by MSE on every step of the
-training episodes (Adam 1e-3, batch 256). ``--head ddpm`` makes it a diffusion policy instead (the
+training episodes (Adam 1e-3, batch ``--batch`` 256). ``--head ddpm`` makes it a diffusion policy instead (the
 same MLP, wider, predicts the noise of the action chunk given the state and the step; DDPM with
 ``--ddpm-steps`` cosine steps, epsilon prediction, ancestral sampling), which can represent the
 expert's multi-modal choices (which contact to push) that MSE averages. ``--width`` / ``--depth`` /
@@ -38,12 +38,28 @@ from uva_jax.evaluation.runner import RunnerConfig, constant_policy, evaluate  #
 SCALE = 64.0  # px per target unit (actions relative to the agent)
 
 
-def features(state: np.ndarray) -> np.ndarray:
-    s = np.asarray(state, np.float64)
+def quantize(state: np.ndarray, px: float) -> np.ndarray:
+    """The state as a coarse image shows it: positions on a ``px`` grid, the angle in steps that move
+    the T's tips (~60 px from its centre) by ``px``."""
+    s = np.array(state, np.float64)
+    if px > 0:
+        s[..., :4] = np.round(s[..., :4] / px) * px
+        s[..., 4] = np.round(s[..., 4] / (px / 60.0)) * (px / 60.0)
+    return s
+
+
+def features(state: np.ndarray, px: float = 0.0) -> np.ndarray:
+    s = quantize(state, px)
     return np.concatenate([s[..., :4] / 256.0 - 1.0, np.sin(s[..., 4:5]), np.cos(s[..., 4:5])], -1).astype(np.float32)
 
 
-def dataset(path: str, horizon: int) -> tuple[np.ndarray, np.ndarray, int]:
+def reference(state: np.ndarray, absolute: bool) -> np.ndarray:
+    """What the predicted actions are relative to: the agent, or the workspace centre (absolute
+    targets, as the image models predict them: the agent's position must then be seen)."""
+    return np.full_like(state[..., :2], 256.0) if absolute else state[..., :2]
+
+
+def dataset(path: str, horizon: int, px: float = 0.0, absolute: bool = False) -> tuple[np.ndarray, np.ndarray, int]:
     src = open_dataset(path, "train")
     xs, ys = [], []
     for i in range(len(src)):
@@ -54,8 +70,8 @@ def dataset(path: str, horizon: int) -> tuple[np.ndarray, np.ndarray, int]:
         t_len = len(act)
         for t in range(t_len):
             idx = np.minimum(np.arange(t, t + horizon), t_len - 1)  # the episode's last action repeated
-            xs.append(features(st[t]))
-            ys.append(((act[idx] - st[t, :2]) / SCALE).reshape(-1))
+            xs.append(features(st[t], px))
+            ys.append(((act[idx] - reference(st[t], absolute)) / SCALE).reshape(-1))
     return np.stack(xs), np.stack(ys).astype(np.float32), len(src)
 
 
@@ -129,12 +145,15 @@ def main() -> int:
     p.add_argument("--width", type=int, default=0, help="hidden width (0: 256 for mse, 512 for ddpm)")
     p.add_argument("--depth", type=int, default=3, help="hidden layers")
     p.add_argument("--ddpm-steps", type=int, default=100, help="diffusion steps (training and sampling)")
+    p.add_argument("--batch", type=int, default=256, help="training batch (samples seen = --steps x --batch)")
+    p.add_argument("--quantize", type=float, default=0.0, help="state seen on a grid of this many px (0: exact)")
+    p.add_argument("--absolute", action="store_true", help="absolute action targets (default: relative to the agent)")
     p.add_argument("--json", default=None)
     a = p.parse_args()
     if not 0 < a.n_action_steps <= a.horizon:
         raise SystemExit(f"--n-action-steps must be in 1..--horizon ({a.horizon}), got {a.n_action_steps}")
     t0 = time.time()
-    x_np, y_np, n_eps = dataset(a.data, a.horizon)
+    x_np, y_np, n_eps = dataset(a.data, a.horizon, a.quantize, a.absolute)
     x, y = jnp.asarray(x_np), jnp.asarray(y_np)
     ddpm, sch = a.head == "ddpm", ddpm_schedule(a.ddpm_steps)
     width = a.width or (512 if ddpm else 256)
@@ -149,7 +168,7 @@ def main() -> int:
     @jax.jit
     def step(params, state, key):
         k_i, k_l = jax.random.split(key)
-        i = jax.random.randint(k_i, (256,), 0, x.shape[0])
+        i = jax.random.randint(k_i, (a.batch,), 0, x.shape[0])
         loss, g = jax.value_and_grad(loss_fn)(params, x[i], y[i], k_l)
         upd, state = opt.update(g, state)
         return optax.apply_updates(params, upd), state, loss
@@ -172,8 +191,8 @@ def main() -> int:
 
     def policy(_params, obs, key):
         st = np.asarray(obs["state"])[:, -1]
-        d = np.asarray(fn(params, jnp.asarray(features(st)), key)).reshape(len(st), h, 2) * SCALE
-        return st[:, None, :2] + d
+        d = np.asarray(fn(params, jnp.asarray(features(st, a.quantize)), key)).reshape(len(st), h, 2) * SCALE
+        return reference(st, a.absolute)[:, None] + d
 
     seeds = list(range(100000, 100000 + a.episodes))
     init = samplers.states_for_seeds(seeds)
@@ -186,7 +205,10 @@ def main() -> int:
         "train_episodes": n_eps,
         "train_steps": int(x.shape[0]),
         "mlp_steps": a.steps,
+        "batch": a.batch,
         "head": a.head,
+        "quantize_px": a.quantize,
+        "absolute": a.absolute,
         "width": width,
         "depth": a.depth,
         "ddpm_steps": a.ddpm_steps if ddpm else None,

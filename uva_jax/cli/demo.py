@@ -1,4 +1,4 @@
-"""``make demo`` / ``uva-demo``: the whole UVA pipeline on PushT at CPU scale, in ~10 minutes.
+"""``make demo`` / ``uva-demo``: the whole UVA pipeline on PushT at CPU scale, in ~8 minutes.
 
 1. **Data**: PushT expert demonstrations generated in MJX (``data_pipelines.generate``; 96x96
    frames, absolute-position actions; the expert takes its best contact, ``--expert-top-k 1``),
@@ -16,8 +16,8 @@
 6. **Report**: ``demo_out/report.md`` with the numbers, ``loss.png`` (training curves) and the
    videos.
 
-At this size the policy beats holding still (about 0.2 against 0.1 mean score) but does not solve
-PushT (a tiny model, 64 demonstrations, ~10 minutes of CPU training); the same commands scale up:
+At this size the policy beats holding still (0.11-0.17 against 0.10 mean score) but does not solve
+PushT (a tiny model, 64 demonstrations, ~4 minutes of UVA training); the same commands scale up:
 ``--episodes 2000 --uva-config configs/uva_pusht.py:small --vae-config configs/vae_pusht.py:small
 --uva-steps 30000`` on a GPU.
 """
@@ -147,9 +147,10 @@ def read_metrics(path: Path) -> tuple[list[dict], list[dict]]:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # ~10 minutes on 2 CPU cores (2026-12-21, docs/RESULTS.md "make demo"): 64 demos of the
-    # unimodal expert, the L2 VAE for 500 steps, UVA from the latent cache (no augmentation)
-    "demo": dict(episodes=64, vae_steps=500, cache_variants=0, uva_steps=3000, eval_episodes=16),
+    # ~8 minutes on 2 CPU cores (483 s, 2026-12-24, docs/RESULTS.md "Samples, not the data"): 64
+    # demos of the unimodal expert, the L2 VAE for 500 steps, UVA from the latent cache (no
+    # augmentation) for 8,000 steps (~50 steps/s since the loader decodes each episode once)
+    "demo": dict(episodes=64, vae_steps=500, cache_variants=0, uva_steps=8000, eval_episodes=16),
     # ~20 minutes on 2 CPU cores: 3x the demos, more VAE and UVA steps, 50 seeds
     "cpu-hour": dict(episodes=192, vae_steps=800, cache_variants=0, uva_steps=10000, eval_episodes=50),
 }
@@ -318,8 +319,10 @@ def report(out: Path, info: dict[str, Any]) -> str:
         "## What to expect",
         "At this size (a tiny model, 64 demonstrations, minutes of CPU training) the policy uses its "
         "observation (a clear shuffled-history gap above) and moves the block, but does not solve PushT: "
-        "expect a mean score around 0.2 against about 0.1 for holding still, no successes, and blurry "
-        'predicted frames (docs/RESULTS.md "make demo"). The same pipeline at scale: '
+        "expect a mean score of 0.11-0.17 against about 0.1 for holding still, no successes, and blurry "
+        "predicted frames. A diffusion policy that sees the true state scores 0.24 after 160 k training "
+        "samples of these demos and 0.64 after 5 M; this run sees 64 k "
+        '(docs/RESULTS.md "Samples, not the data"). The same pipeline at scale: '
         "`python -m data_pipelines.generate --task pusht --episodes 2000 --top-k 1 --out data/pusht`, "
         "`uva-train-vae --config configs/vae_pusht.py:small --data data/pusht --workdir runs/vae`, "
         "`uva-train --config configs/uva_pusht.py:small --workdir runs/uva --config.data.path=data/pusht "
