@@ -151,8 +151,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # demos of the unimodal expert, the L2 VAE for 500 steps, UVA from the latent cache (no
     # augmentation) for 8,000 steps (~50 steps/s since the loader decodes each episode once)
     "demo": dict(episodes=64, vae_steps=500, cache_variants=0, uva_steps=8000, eval_episodes=16),
-    # ~20 minutes on 2 CPU cores: 3x the demos, more VAE and UVA steps, 50 seeds
-    "cpu-hour": dict(episodes=192, vae_steps=800, cache_variants=0, uva_steps=10000, eval_episodes=50),
+    # ~25 minutes on 2 CPU cores (1,502 s, 2026-12-24): 3x the demos, more VAE steps, 60,000 UVA
+    # steps (480 k samples), 50 seeds
+    "cpu-hour": dict(episodes=192, vae_steps=800, cache_variants=0, uva_steps=60000, eval_episodes=50),
 }
 
 
