@@ -66,12 +66,13 @@ class WindowSource:
         self.index = window_starts(lengths, spec)
         self._cache: dict[int, Any] = {}  # insertion order = recency (re-inserted on a hit)
         self._sizes: dict[int, int] = {}
+        self._bytes = 0  # sum of _sizes
         self._lock = threading.Lock()  # grain's prefetch threads read windows concurrently
 
     def __getstate__(self) -> dict[str, Any]:  # worker processes: no lock, no cached episodes
         state = dict(self.__dict__)
         state.pop("_lock", None)
-        state["_cache"], state["_sizes"] = {}, {}
+        state["_cache"], state["_sizes"], state["_bytes"] = {}, {}, 0
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -94,11 +95,11 @@ class WindowSource:
         with self._lock:
             if e not in self._cache:
                 self._cache[e], self._sizes[e] = ep, size
-            total = sum(self._sizes.values())
-            while len(self._cache) > MIN_CACHED_EPISODES and total > self.cache_bytes:
+                self._bytes += size
+            while len(self._cache) > MIN_CACHED_EPISODES and self._bytes > self.cache_bytes:
                 old = next(iter(self._cache))
                 self._cache.pop(old)
-                total -= self._sizes.pop(old)
+                self._bytes -= self._sizes.pop(old)
         return ep
 
     def __getitem__(self, i: int) -> dict[str, Any]:

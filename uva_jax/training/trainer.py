@@ -364,6 +364,8 @@ def _loop(setup, state, it, data, ckpt, wd, meta, evaluators, stop_at) -> dict[s
     writer = MetricWriter(wd, tensorboard=bool(t.get("tensorboard", True)), wandb=t.get("wandb", None))
     log_every = max(1, int(t.get("log_every", 50)))
     val = inputs.val_batches(data.val_sources, data.local_batch, int(t.get("val_batches", 2)), seed=1)
+    if val and int(t.get("val_every", 0)):
+        val_modes(setup.cfg, setup.model_cfg.modes)  # a wrong name fails now, not at the first validation
     raise_nonfinite = t.get("nonfinite", "raise") == "raise"
     compiled = None
     flops = None
