@@ -2,7 +2,7 @@
 to gym-pusht 0.1.8's single-env CPU figure measured in the same run.
 
     python benchmarks/env_throughput.py [--sizes 1,256,4096,16384] [--steps 30] [--no-pixels]
-      [--gym-steps 300] [--devices 1,8] [--dynamics quasistatic,pymunk] [--solver 1,2]
+      [--gym-steps 300] [--devices 1,8] [--dynamics quasistatic,pymunk] [--solver 1,2] [--walls plane]
 
 ``--devices`` splits the envs over that many local devices (a 1-D ``env`` mesh; the sharded MJX
 evaluation of the runner does the same): one row per (devices, envs), with the scaling efficiency
@@ -116,12 +116,15 @@ def main() -> None:
         default=None,
         help="I,L[,P]: MJX Newton iterations, ls_iterations, passes (default: pusht_physics.SOLVER)",
     )
+    p.add_argument("--walls", default=None, help=f"wall geometry {phys.WALL_KINDS} (default: pusht_physics.WALLS)")
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     args = p.parse_args()
     dyns = [x for x in args.dynamics.split(",") if x]
-    if args.solver:
-        for dyn in dyns:
+    for dyn in dyns:
+        if args.solver:
             phys.set_solver(dyn, *phys.parse_solver(args.solver))
+        if args.walls:
+            phys.set_walls(dyn, args.walls)
     dev = jax.devices()[0]
     label = f"{dev.platform} {getattr(dev, 'device_kind', '')} x{jax.local_device_count()}"
     print(f"device: {label} | jax {jax.__version__}")
@@ -130,7 +133,8 @@ def main() -> None:
     def dump() -> None:
         if args.json:
             head = {"device": label, "jax": jax.__version__, "pixels": not args.no_pixels, "steps": args.steps}
-            head |= {"solver": {d: list(phys.SOLVER[d]) for d in dyns}, "gym_pusht_steps_per_s": gym}
+            head |= {"solver": {d: list(phys.SOLVER[d]) for d in dyns}, "walls": {d: phys.WALLS[d] for d in dyns}}
+            head |= {"gym_pusht_steps_per_s": gym}
             Path(args.json).write_text(json.dumps({**head, "rows": rows}, indent=1))
 
     gym = None
@@ -140,6 +144,7 @@ def main() -> None:
         except ImportError:
             print("gym-pusht not installed: skipping its baseline")
     print("solver (iterations, ls_iterations, passes): " + ", ".join(f"{d} {phys.SOLVER[d]}" for d in dyns))
+    print("walls: " + ", ".join(f"{d} {phys.WALLS[d]}" for d in dyns))
     hdr = f"{'dynamics':<12}{'devices':>7} {'envs':>7} {'env-steps/s':>14}"
     print(hdr + f" {'x gym-pusht':>12} {'efficiency':>10} {'compile s':>10}")
     if gym:

@@ -70,11 +70,14 @@ def main(argv=None) -> int:
     p.add_argument("--gym-seeds", default="", help="START:STOP of gym-pusht seeds (its own sampler; '' for none)")
     p.add_argument("--dynamics", default="quasistatic,pymunk")
     p.add_argument("--solver", action="append", default=[], help="DYN=I,L[,P]: MJX Newton limits (repeatable)")
+    p.add_argument("--walls", action="append", default=[], help="DYN=segment|plane: wall geometry (repeatable)")
     p.add_argument("--json", default=None, help="per-seed results and the tables as JSON")
     a = p.parse_args(argv)
     for spec in a.solver:
-        dyn, lim = spec.split("=")
+        dyn, lim = phys.parse_override(spec, "solver")
         phys.set_solver(dyn, *phys.parse_solver(lim))
+    for spec in a.walls:
+        phys.set_walls(*phys.parse_override(spec, "walls"))
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     import gym_pusht  # noqa: F401
     import gymnasium as gym
@@ -82,8 +85,10 @@ def main(argv=None) -> int:
     act = jax.jit(functools.partial(pusht_expert_act, params=ExpertParams()))
     env = gym.make("gym_pusht/PushT-v0", obs_type="state")
     dyns = [d for d in a.dynamics.split(",") if d]
-    out: dict = {"solver": {d: list(phys.SOLVER[d]) for d in dyns}, "dynamics": {}, "samplers": {}}
+    out: dict = {"solver": {d: list(phys.SOLVER[d]) for d in dyns}, "walls": {d: phys.WALLS[d] for d in dyns}}
+    out |= {"dynamics": {}, "samplers": {}}
     print("MJX solver (iterations, ls_iterations, passes): " + ", ".join(f"{d} {phys.SOLVER[d]}" for d in dyns))
+    print("walls: " + ", ".join(f"{d} {phys.WALLS[d]}" for d in dyns))
     for sampler, seeds in (("dp_legacy", _seeds(a.dp_seeds)), ("gym_pusht", _seeds(a.gym_seeds))):
         if not seeds:
             continue

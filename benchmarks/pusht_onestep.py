@@ -77,11 +77,14 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dynamics", default="quasistatic,pymunk", help="comma list (uva_jax.envs.pusht_physics.DYNAMICS)")
     p.add_argument("--solver", action="append", default=[], help="DYN=I,L[,P]: MJX Newton limits (repeatable)")
+    p.add_argument("--walls", action="append", default=[], help="DYN=segment|plane: wall geometry (repeatable)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     for spec in a.solver:
-        dyn, lim = spec.split("=")
+        dyn, lim = phys.parse_override(spec, "solver")
         phys.set_solver(dyn, *phys.parse_solver(lim))
+    for spec in a.walls:
+        phys.set_walls(*phys.parse_override(spec, "walls"))
     if a.data:
         d = pt.load(a.data)
         src = a.data
@@ -92,8 +95,9 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     print(f"device: {dev.platform} | jax {jax.__version__} | {src} | {len(d['t'])} transitions")
     solver = {k: list(v) for k, v in phys.SOLVER.items()}
-    out = {"source": src, "device": dev.platform, "solver": solver, "dynamics": {}}
+    out = {"source": src, "device": dev.platform, "solver": solver, "walls": dict(phys.WALLS), "dynamics": {}}
     print("MJX solver (iterations, ls_iterations, passes): " + ", ".join(f"{k} {v}" for k, v in phys.SOLVER.items()))
+    print("walls: " + ", ".join(f"{k} {v}" for k, v in phys.WALLS.items()))
     for dyn in [x for x in a.dynamics.split(",") if x]:
         res = onestep_errors(d, dynamics=dyn)
         report(dyn, res)

@@ -7,7 +7,9 @@ training episodes (Adam 1e-3, batch ``--batch`` 256). ``--head ddpm`` makes it a
 same MLP, wider, predicts the noise of the action chunk given the state and the step; DDPM with
 ``--ddpm-steps`` cosine steps, epsilon prediction, ancestral sampling), which can represent the
 expert's multi-modal choices (which contact to push) that MSE averages. ``--width`` / ``--depth`` /
-``--ddpm-steps`` size it like a model's action head. It then runs closed loop in MJX PushT on the DP test seeds
+``--ddpm-steps`` size it like a model's action head; ``--lr``, ``--batch-mul`` (noise draws per row) and
+``--per-action`` (each action of the chunk diffused on its own, as UVA's action head does) probe how
+fast it learns. It then runs closed loop in MJX PushT on the DP test seeds
 from 100000, executing ``--n-action-steps`` actions per call, beside holding the agent still. No
 images, no VAE, no diffusion: if this policy cannot reach a score on some data, an image policy
 trained on the same data is not expected to either.
@@ -106,7 +108,16 @@ def t_embed(t: jax.Array, dim: int = 32) -> jax.Array:
     return jnp.concatenate([jnp.sin(a), jnp.cos(a)], -1)
 
 
-def ddpm_loss(params: list, sch: dict, x: jax.Array, y: jax.Array, key: jax.Array) -> jax.Array:
+def per_action(x: jax.Array, y: jax.Array | None, h: int) -> tuple[jax.Array, jax.Array | None]:
+    """One row per action (the UVA action head's layout): the state plus a one-hot action index."""
+    n = x.shape[0]
+    xi = jnp.concatenate([jnp.repeat(x, h, 0), jnp.tile(jnp.eye(h, dtype=x.dtype), (n, 1))], -1)
+    return xi, None if y is None else y.reshape(n * h, -1)
+
+
+def ddpm_loss(params: list, sch: dict, x: jax.Array, y: jax.Array, key: jax.Array, mul: int = 1) -> jax.Array:
+    """Epsilon-prediction loss; ``mul`` noise draws per row (MAR's diffusion_batch_mul)."""
+    x, y = jnp.tile(x, (mul, 1)), jnp.tile(y, (mul, 1))
     kt, kn = jax.random.split(key)
     t = jax.random.randint(kt, (x.shape[0],), 0, len(sch["ab"]))
     eps = jax.random.normal(kn, y.shape)
@@ -148,6 +159,11 @@ def main() -> int:
     p.add_argument("--batch", type=int, default=256, help="training batch (samples seen = --steps x --batch)")
     p.add_argument("--quantize", type=float, default=0.0, help="state seen on a grid of this many px (0: exact)")
     p.add_argument("--absolute", action="store_true", help="absolute action targets (default: relative to the agent)")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam peak learning rate (ddpm: cosine decay to 5 %%)")
+    p.add_argument("--batch-mul", type=int, default=1, help="ddpm: noise draws per training row")
+    p.add_argument(
+        "--per-action", action="store_true", help="ddpm: diffuse each action on its own (as UVA's head), not the chunk"
+    )
     p.add_argument("--json", default=None)
     a = p.parse_args()
     if not 0 < a.n_action_steps <= a.horizon:
@@ -156,14 +172,22 @@ def main() -> int:
     x_np, y_np, n_eps = dataset(a.data, a.horizon, a.quantize, a.absolute)
     x, y = jnp.asarray(x_np), jnp.asarray(y_np)
     ddpm, sch = a.head == "ddpm", ddpm_schedule(a.ddpm_steps)
+    if a.per_action and not ddpm:
+        raise SystemExit("--per-action needs --head ddpm")
+    h = a.horizon
+    split = (lambda xs, ys: per_action(xs, ys, h)) if a.per_action else (lambda xs, ys: (xs, ys))  # noqa: E731
+    x_dim = x.shape[1] + (h if a.per_action else 0)
+    y_dim = y.shape[1] // h if a.per_action else y.shape[1]
     width = a.width or (512 if ddpm else 256)
-    sizes = [y.shape[1] + x.shape[1] + 32 if ddpm else x.shape[1], *[width] * a.depth, y.shape[1]]
+    sizes = [y_dim + x_dim + 32 if ddpm else x_dim, *[width] * a.depth, y_dim]
     params = mlp_init(jax.random.key(a.seed), sizes)
-    opt = optax.adam(1e-3) if not ddpm else optax.adam(optax.cosine_decay_schedule(1e-3, a.steps, 0.05))
+    opt = optax.adam(a.lr) if not ddpm else optax.adam(optax.cosine_decay_schedule(a.lr, a.steps, 0.05))
     state = opt.init(params)
 
     def loss_fn(q, xi, yi, k):
-        return ddpm_loss(q, sch, xi, yi, k) if ddpm else jnp.mean((mlp(q, xi) - yi) ** 2)
+        if not ddpm:
+            return jnp.mean((mlp(q, xi) - yi) ** 2)
+        return ddpm_loss(q, sch, *split(xi, yi), k, a.batch_mul)
 
     @jax.jit
     def step(params, state, key):
@@ -180,14 +204,13 @@ def main() -> int:
         if (s + 1) % max(a.steps // 10, 1) == 0:
             losses.append((s + 1, float(loss)))
     if ddpm:  # one sample per training step: how far a draw lands from the expert's action
-        fn = jax.jit(lambda q, xs, k: ddpm_sample(q, sch, xs, y.shape[1], k))
+        fn = jax.jit(lambda q, xs, k: ddpm_sample(q, sch, split(xs, None)[0], y_dim, k).reshape(xs.shape[0], -1))
         pred = fn(params, x, jax.random.key(a.seed + 2))
     else:
         fn = jax.jit(lambda q, xs, _k: mlp(q, xs))
         pred = fn(params, x, None)
     train_rms = float(jnp.sqrt(jnp.mean((pred - y) ** 2))) * SCALE
     hold_rms = float(jnp.sqrt(jnp.mean(y**2))) * SCALE
-    h = a.horizon
 
     def policy(_params, obs, key):
         st = np.asarray(obs["state"])[:, -1]
@@ -212,6 +235,9 @@ def main() -> int:
         "width": width,
         "depth": a.depth,
         "ddpm_steps": a.ddpm_steps if ddpm else None,
+        "lr": a.lr,
+        "batch_mul": a.batch_mul if ddpm else None,
+        "per_action": a.per_action,
         "horizon": h,
         "n_action_steps": a.n_action_steps,
         "train_rms_px_per_dim": train_rms,

@@ -10,6 +10,7 @@ from conftest import ROOT
 from data_pipelines import pymunk_transitions as pt
 from uva_jax.envs import pusht_physics as phys
 from uva_jax.envs.pusht import PushTConfig, PushTEnv
+from uva_jax.evaluation import onestep
 from uva_jax.evaluation.onestep import onestep_errors
 
 SMALL = ROOT / "tests" / "data" / "pymunk_transitions_small.npz"
@@ -37,20 +38,51 @@ def test_load_names_a_bad_file(tmp_path):
 
 
 def test_pymunk_dynamics_one_step_errors_at_pymunks_floor(data):
-    """From the observation-level state (the T at rest), over the contact steps: the carried-velocity
-    dynamics is at pymunk's own floor (a fresh pymunk space in that state) and far below the
-    quasi-static one; it resolves overlaps at pymunk's rate (figures of 2026-12-22, CPU)."""
+    """Over the contact steps: from pymunk's full state (the T's velocity given) the carried-velocity
+    dynamics lands within 0.06 px in median; from the observation-level state (the T at rest) it is
+    near pymunk's own floor (a fresh pymunk space in that state) and far below the quasi-static
+    one; it resolves overlaps at pymunk's rate (figures of 2026-12-24, CPU)."""
     new = onestep_errors(data, dynamics="pymunk")
     old = onestep_errors(data, dynamics="quasistatic")
-    assert new["all"]["floor_pos_px"]["median"] < 0.2  # the data: pymunk's floor
-    assert new["all"]["pos_px"]["median"] < 0.2  # measured 0.15
+    assert new["all"]["floor_pos_px"]["median"] < 0.2  # the data: pymunk's floor, 0.149
+    assert new["all"]["pos_px_true_vel"]["median"] < 0.08  # measured 0.057 (0.047 on 7,607 contact steps)
+    assert new["all"]["pos_px"]["median"] < 0.3  # measured 0.22
     assert new["all"]["pos_px"]["median"] < 0.25 * old["all"]["pos_px"]["median"]  # 1.46 quasi-static
     for fam in ("sweep_dp", "sweep_gym", "exit_return"):
-        assert new[fam]["pos_px"]["median"] < 0.3, fam  # 0.08 / 0.15 / 0.22
+        assert new[fam]["pos_px_true_vel"]["median"] < 0.1, fam  # 0.04 / 0.06 / 0.06
+        assert new[fam]["pos_px"]["median"] < 0.4, fam  # 0.14 / 0.15 / 0.31 (floor 0.07 / 0.14 / 0.36)
         assert new[fam]["pos_px"]["p90"] < 2.5, fam
     push = new["overlap"]["first_push_px"]
     assert abs(push["ours"]["median"] / push["pymunk"]["median"] - 1) < 0.15  # 14.6 vs 14.2 px (old: 31.0)
     assert new["wall_jam"]["depth_abs_diff_px"]["median"] < 0.1
+
+
+def test_segment_walls_follow_pymunk_where_a_T_straddles_a_wall(data):
+    """gym-pusht's walls are thin segments: a T that overlaps one leaves by the side it overlaps
+    least. The segment walls (the default) keep the overlap family at pymunk's floor and the jam
+    depth near pymunk's; planes push every part of the T back inside (figures of 2026-12-24)."""
+    assert phys.WALLS["pymunk"] == "segment"
+    seg = onestep_errors(data, dynamics="pymunk")
+    try:
+        phys.set_walls("pymunk", "plane")
+        onestep._mjx_next.clear_cache()  # traced programs keep the model they were traced with
+        plane = onestep_errors(data, dynamics="pymunk")
+    finally:
+        phys.set_walls("pymunk", "segment")
+        onestep._mjx_next.clear_cache()
+    floor = seg["overlap"]["floor_pos_px"]["p90"]  # 2.67 px
+    assert seg["overlap"]["pos_px"]["p90"] < 1.25 * floor  # 2.42
+    assert plane["overlap"]["pos_px"]["p90"] > 3 * floor  # 12.86
+    depth = lambda r: r["wall_jam"]["depth_abs_diff_px"]["p90"]  # noqa: E731
+    assert depth(seg) < 0.5 * depth(plane)  # 3.08 against 10.22 px
+
+
+def test_wall_and_override_settings_name_bad_values():
+    with pytest.raises(ValueError, match=r"PushT walls 'mesh': expected one of \('segment', 'plane'\)"):
+        phys.set_walls("pymunk", "mesh")
+    with pytest.raises(ValueError, match=r"PushT walls 'pymnk=plane': expected DYNAMICS=VALUE"):
+        phys.parse_override("pymnk=plane", "walls")
+    assert phys.parse_override("quasistatic=1,1", "solver") == ("quasistatic", "1,1")
 
 
 def test_pymunk_dynamics_carries_the_T_velocity_across_env_steps():

@@ -11,15 +11,16 @@
     first moves the T with the velocity that the previous sub-step's contact solve left
     (``qvel[2:5]``, carried across env steps too, as pymunk does; no observation shows it), then
     finds contacts and solves them from rest (``space.damping = 0`` zeroes the T's velocity before
-    the solve), keeping the solved velocity for the next sub-step. The contacts are set so that the
-    solve removes the approaching velocity and corrects ~6 % of a penetration per sub-step, which
-    is Chipmunk's collision bias (``(1 - 0.1)^60`` per second): ``solref = (-607, -107)`` (direct
-    stiffness / damping), ``solimp = (0.99, 0.99, 1 px)``. Fitted on gym-pusht transitions
-    (``benchmarks/pusht_onestep.py``; docs/RESULTS.md "One-step contact dynamics").
+    the solve), keeping the solved velocity for the next sub-step. The contacts are Chipmunk's
+    solve written as MuJoCo's (``PYMUNK_SOLREF``): it removes the approaching normal velocity
+    exactly (damping ``1 / dt``) and corrects Chipmunk's collision bias of a penetration per
+    sub-step (``1 - (1 - 0.1)^(60 dt)``, 6.1 %), at impedance 0.99. Checked on gym-pusht
+    transitions (``benchmarks/pusht_onestep.py``; docs/RESULTS.md "One-step contact dynamics").
   - ``"quasistatic"`` (``PushTConfig(dynamics="quasistatic")``, the default until 2026-12-22): the
     T's velocity is zeroed before every sub-step and MuJoCo integrates it after the solve;
     ``solref = (0.02, 1)``, ``solimp = (0.9, 0.95, 1 px)``.
-- Walls are planes at the segments' inner faces (7 and 504 px); they only touch the T.
+- Walls (``WALLS``) are gym-pusht's segments of radius 2 px as thin boxes (``"pymunk"``), or planes at
+  the segments' inner faces, 7 and 504 px (``"quasistatic"``, or ``set_walls``); they only touch the T.
 
 Internally metres (1 m = 1000 px, keeping MuJoCo's solver tolerances in their intended range);
 the public API is in benchmark pixels.
@@ -32,6 +33,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 
 from uva_jax.envs import pusht_geometry as geo
 
@@ -43,8 +45,21 @@ PX = 1e-3  # metres per pixel
 
 DYNAMICS = ("pymunk", "quasistatic")
 DEFAULT_DYNAMICS = "pymunk"  # PushTConfig.dynamics
+# Chipmunk's contact solve per sub-step: the normal impulse brings the approach velocity to 0 and
+# the bias pseudo-velocity moves a penetration out by BIAS of its depth (pymunk's defaults:
+# collision_bias 0.9^60 per second). MuJoCo's direct solref (-k, -b) gives K = k / d^2, B = b / d
+# and the solve reaches d of that reference acceleration, so b = 1 / dt and k = d * BIAS / dt^2.
+# The old fit (-607, -107) was tuned from a T at rest and overshot the velocity by 7 % to make up
+# for the velocity pymunk carries: 0.151 px median error from pymunk's full state, now 0.047
+# (docs/RESULTS.md "Chipmunk's solve written as MuJoCo's", 2026-12-24).
+PYMUNK_IMPEDANCE = 0.99
+PYMUNK_BIAS = 1.0 - 0.9 ** (60.0 * geo.SIM_DT)
+PYMUNK_SOLREF = (PYMUNK_IMPEDANCE * PYMUNK_BIAS / geo.SIM_DT**2, 1.0 / geo.SIM_DT)  # (k, b): 605.95, 100
 CONTACT = {  # (solref, solimp) of every geom per dynamics
-    "pymunk": ("-607 -107", "0.99 0.99 0.001 0.5 2"),
+    "pymunk": (
+        f"{-PYMUNK_SOLREF[0]:.4f} {-PYMUNK_SOLREF[1]:.4f}",
+        f"{PYMUNK_IMPEDANCE} {PYMUNK_IMPEDANCE} 0.001 0.5 2",
+    ),
     "quasistatic": ("0.02 1", "0.9 0.95 0.001 0.5 2"),
 }
 # Newton solver (iterations, ls_iterations, passes) per dynamics. Read when a model is first built
@@ -69,14 +84,7 @@ PUSHT_XML = f"""
     <geom condim="1" solref="{{solref}}" solimp="{{solimp}}"/>
   </default>
   <worldbody>
-    <geom name="wall_left" type="plane" pos="0.007 0.2555 0" zaxis="1 0 0" size="0.3 0.3 0.01"
-          contype="0" conaffinity="1"/>
-    <geom name="wall_right" type="plane" pos="0.504 0.2555 0" zaxis="-1 0 0" size="0.3 0.3 0.01"
-          contype="0" conaffinity="1"/>
-    <geom name="wall_top" type="plane" pos="0.2555 0.007 0" zaxis="0 1 0" size="0.3 0.3 0.01"
-          contype="0" conaffinity="1"/>
-    <geom name="wall_bottom" type="plane" pos="0.2555 0.504 0" zaxis="0 -1 0" size="0.3 0.3 0.01"
-          contype="0" conaffinity="1"/>
+{{walls}}
     <body name="agent">
       <joint name="agent_x" type="slide" axis="1 0 0"/>
       <joint name="agent_y" type="slide" axis="0 1 0"/>
@@ -96,6 +104,59 @@ PUSHT_XML = f"""
 """
 
 
+# Wall geometry per dynamics (``WALL_KINDS``). "segment": gym-pusht's walls as they are, segments of
+# radius 2 px (thin boxes 4 px thick, the length of each segment plus its caps), so a T that
+# straddles a wall is pushed out the side it overlaps least, as Chipmunk does; "plane": half-spaces
+# at the segments' inner faces, which push any part of the T beyond a face back inside (cheaper
+# plane-box contacts: 1.3-1.8x the env steps/s on a CPU; docs/RESULTS.md "Chipmunk's solve written as MuJoCo's").
+WALL_KINDS = ("segment", "plane")
+WALLS = {"pymunk": "segment", "quasistatic": "plane"}
+_WALL_NAMES = ("left", "top", "right", "bottom")  # geo.WALL_SEGMENTS order
+
+
+def _wall_geoms(kind: str) -> str:
+    attrs = 'contype="0" conaffinity="1"'
+    lo, hi = geo.WALL_INNER_LO * PX, geo.WALL_INNER_HI * PX
+    mid = (lo + hi) / 2
+    planes = {
+        "left": (f"{lo} {mid} 0", "1 0 0"),
+        "top": (f"{mid} {lo} 0", "0 1 0"),
+        "right": (f"{hi} {mid} 0", "-1 0 0"),
+        "bottom": (f"{mid} {hi} 0", "0 -1 0"),
+    }
+    out = []
+    for name, (a, b) in zip(_WALL_NAMES, geo.WALL_SEGMENTS.astype(float), strict=True):
+        if kind == "plane":
+            pos, axis = planes[name]
+            geom = f'<geom name="wall_{name}" type="plane" pos="{pos}" zaxis="{axis}" size="0.3 0.3 0.01" {attrs}/>'
+            out.append("    " + geom)
+            continue
+        c, ext = (a + b) / 2 * PX, np.abs(b - a) / 2 * PX + geo.WALL_RADIUS * PX  # + the round caps
+        out.append(
+            f'    <geom name="wall_{name}" type="box" pos="{c[0]:.4f} {c[1]:.4f} 0" '
+            f'size="{ext[0]:.4f} {ext[1]:.4f} 0.03" {attrs}/>'
+        )
+    return "\n".join(out)
+
+
+def set_walls(dynamics: str, kind: str) -> None:
+    """Use this wall geometry (``WALL_KINDS``) for ``dynamics`` from now on (clears the model cache;
+    programs already traced keep the model they were traced with)."""
+    _check(dynamics)
+    if kind not in WALL_KINDS:
+        raise ValueError(f"PushT walls {kind!r}: expected one of {WALL_KINDS}")
+    WALLS[dynamics] = kind
+    pusht_model.cache_clear()
+
+
+def parse_override(text: str, what: str) -> tuple[str, str]:
+    """``"DYN=VALUE"`` (a benchmark's ``--solver`` / ``--walls``) -> (dynamics, value), checked."""
+    dyn, sep, val = text.partition("=")
+    if not sep or dyn not in DYNAMICS:
+        raise ValueError(f"PushT {what} {text!r}: expected DYNAMICS=VALUE with DYNAMICS one of {DYNAMICS}")
+    return dyn, val
+
+
 def _check(dynamics: str) -> None:
     if dynamics not in DYNAMICS:
         raise ValueError(f"PushT dynamics {dynamics!r}: expected one of {DYNAMICS}")
@@ -106,6 +167,7 @@ def pusht_xml(dynamics: str = DEFAULT_DYNAMICS) -> str:
     solref, solimp = CONTACT[dynamics]
     it, ls, _ = SOLVER[dynamics]
     xml = PUSHT_XML.replace("{solref}", solref).replace("{solimp}", solimp)
+    xml = xml.replace("{walls}", _wall_geoms(WALLS[dynamics]))
     return xml.replace("{iterations}", str(it)).replace("{ls_iterations}", str(ls))
 
 
