@@ -50,11 +50,11 @@ DEFAULT_DYNAMICS = "pymunk"  # PushTConfig.dynamics
 # collision_bias 0.9^60 per second). MuJoCo's direct solref (-k, -b) gives K = k / d^2, B = b / d
 # and the solve reaches d of that reference acceleration, so b = 1 / dt and k = d * BIAS / dt^2.
 # The old fit (-607, -107) was tuned from a T at rest and overshot the velocity by 7 % to make up
-# for the velocity pymunk carries: 0.151 px median error from pymunk's full state, now 0.047
+# for the velocity pymunk carries: 0.151 px median error from pymunk's full state, now 0.049
 # (docs/RESULTS.md "Chipmunk's solve written as MuJoCo's", 2026-12-24).
 PYMUNK_IMPEDANCE = 0.99
 PYMUNK_BIAS = 1.0 - 0.9 ** (60.0 * geo.SIM_DT)
-PYMUNK_SOLREF = (PYMUNK_IMPEDANCE * PYMUNK_BIAS / geo.SIM_DT**2, 1.0 / geo.SIM_DT)  # (k, b): 605.95, 100
+PYMUNK_SOLREF = (PYMUNK_IMPEDANCE * PYMUNK_BIAS / geo.SIM_DT**2, 1.0 / geo.SIM_DT)  # (k, b): 606.47, 100
 CONTACT = {  # (solref, solimp) of every geom per dynamics
     "pymunk": (
         f"{-PYMUNK_SOLREF[0]:.4f} {-PYMUNK_SOLREF[1]:.4f}",
