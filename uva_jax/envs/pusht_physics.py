@@ -132,9 +132,11 @@ def _wall_geoms(kind: str) -> str:
             out.append("    " + geom)
             continue
         c, ext = (a + b) / 2 * PX, np.abs(b - a) / 2 * PX + geo.WALL_RADIUS * PX  # + the round caps
+        # tall (0.5 m half-height against the T's 0.02) so that the box-box separating axis is
+        # never z: a T 50 px deep in a thin wall would otherwise be "pushed" out of the plane
         out.append(
             f'    <geom name="wall_{name}" type="box" pos="{c[0]:.4f} {c[1]:.4f} 0" '
-            f'size="{ext[0]:.4f} {ext[1]:.4f} 0.03" {attrs}/>'
+            f'size="{ext[0]:.4f} {ext[1]:.4f} 0.5" {attrs}/>'
         )
     return "\n".join(out)
 
