@@ -48,6 +48,10 @@ def get_config(arg: str | None = None):
             video_head=common.head(clip_denoised=False, width=256, depth=3, x0_clip=5.0),
             action_head=common.head(clip_denoised=True, width=256, depth=3),
             action_agg_pool=2,  # 8x8 grid pooled to 2x2: each cell 4x4 tokens, as in the paper model
+            # variance-preserving aggregator init: the condition varies across windows from step 0; on one
+            # H200 (2026-12-24) a lower policy loss at every validation than the official init (0.094 vs
+            # 0.102 at 7k steps), docs/FIDELITY.md "Aggregator init"
+            action_agg_init="he",
         )
     else:
         cfg.model = common.tiny_model()

@@ -109,6 +109,30 @@ def _methods(rows: Iterable[dict[str, Any]]) -> list[str]:
     return [m for m in METHOD_ORDER if m in seen] + sorted(seen - set(METHOD_ORDER))
 
 
+def _lease_of(p: Path) -> tuple[Path, dict[str, Any], str] | None:
+    """``(lease folder, run_info, variant)`` of an evaluation ``LEASE/eval_NAME[_SUFFIX]/summary.json``
+    that launch/lease_pusht.py wrote (``run_info.json`` beside its ``eval_*`` folders); else None."""
+    folder = p.parent.parent
+    if not p.parent.name.startswith("eval_") or not (folder / "run_info.json").exists():
+        return None
+    info = _load(folder / "run_info.json") or {}
+    rest = p.parent.name[len("eval_") :]
+    names = [n for n in info.get("variants", {}) if rest == n or rest.startswith(n + "_")]
+    return (folder, info, max(names, key=len)) if names else None
+
+
+def _ablation(p: Path) -> bool:
+    """An evaluation of a lease variant trained with overrides of its config (a sweep, e.g.
+    ``model.action_agg_init=he``): listed in the training-runs table, but never the method's figure."""
+    lease = _lease_of(p)
+    return bool(lease) and _swept(lease[1]["variants"][lease[2]])
+
+
+def _swept(variant: dict[str, Any]) -> bool:
+    """A lease variant with config overrides other than the task it trains."""
+    return any(not o.removeprefix("--config.").startswith("task=") for o in variant.get("overrides", []))
+
+
 def _policy_index(policy: list[tuple[Path, dict[str, Any]]]) -> dict[tuple, dict[str, Any]]:
     """(method, task, backend, disturbance, n_history) -> the run with the most episodes."""
     idx: dict[tuple, dict[str, Any]] = {}
@@ -130,6 +154,7 @@ def _pick(idx, method, task, backend="mjx", disturbance="none", n_history=None):
 
 
 def policy_tables(policy: list[tuple[Path, dict[str, Any]]]) -> list[str]:
+    policy = [(p, d) for p, d in policy if not _ablation(p)]
     idx = _policy_index(policy)
     rows = [d for _, d in policy]
     methods = _methods(rows)
@@ -190,9 +215,7 @@ def policy_tables(policy: list[tuple[Path, dict[str, Any]]]) -> list[str]:
         md.append("")
 
     md += paired_table(policy)
-    pairs = [
-        (m, t) for m in methods for t in ("pusht", "pusht_m") if _pick(idx, m, t, "mjx") and _pick(idx, m, t, "gym")
-    ]
+    pairs = _crosssim_pairs(policy)
     if pairs:
         md += [
             "### Cross-simulator check (same policy, MJX vs gym-pusht 0.1.8)",
@@ -200,11 +223,31 @@ def policy_tables(policy: list[tuple[Path, dict[str, Any]]]) -> list[str]:
             "| method | task | MJX | gym-pusht | gym − MJX |",
             "| --- | --- | --- | --- | --- |",
         ]
-        for m, t in pairs:
-            a, b = _pick(idx, m, t, "mjx"), _pick(idx, m, t, "gym")
-            md.append(f"| {m} | {t} | {_cell(a)} | {_cell(b)} | {b['mean_score'] - a['mean_score']:+.2f} |")
+        for a, b in pairs:
+            m = a.get("method", "UVA")
+            md.append(f"| {m} | {a['task']} | {_cell(a)} | {_cell(b)} | {b['mean_score'] - a['mean_score']:+.2f} |")
         md.append("")
     return md
+
+
+def _crosssim_pairs(policy: list[tuple[Path, dict[str, Any]]]) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """(MJX, gym-pusht) evaluations of the same policy: of the same lease variant, else of the same
+    ``checkpoint`` where the summaries name one, else of the same method and task (the default
+    dynamics preferred, then most episodes)."""
+    groups: dict[tuple, dict[str, list[dict[str, Any]]]] = {}
+    for p, d in policy:
+        if d.get("disturbance", "none") != "none":
+            continue
+        lease = _lease_of(p)
+        k = (d.get("method", "UVA"), d["task"], (lease[0].name, lease[2]) if lease else d.get("checkpoint"))
+        groups.setdefault(k, {}).setdefault(d["backend"], []).append(d)
+    out = []
+    for k in sorted(groups, key=lambda k: (METHOD_ORDER + [k[0]]).index(k[0])):
+        g = groups[k]
+        if g.get("mjx") and g.get("gym"):
+            a = max(g["mjx"], key=lambda d: (d.get("dynamics", "pymunk") == "pymunk", d["n_episodes"]))
+            out.append((a, max(g["gym"], key=lambda d: d["n_episodes"])))
+    return out
 
 
 def mpc_table(mpc: list[tuple[Path, dict[str, Any]]]) -> list[str]:
@@ -319,7 +362,7 @@ def _per_seed(policy: list[tuple[Path, dict[str, Any]]], method: str, task: str)
     the most episodes), from the ``per_seed.json`` beside its summary."""
     cands = [(p, d) for p, d in policy if d.get("method", "UVA") == method and d["task"] == task
              and d["backend"] == "mjx" and d.get("disturbance", "none") == "none"
-             and (p.parent / "per_seed.json").exists()]  # fmt: skip
+             and d.get("dynamics", "pymunk") == "pymunk" and (p.parent / "per_seed.json").exists()]  # fmt: skip
     if not cands:
         return None
     p, _ = max(cands, key=lambda pd: pd[1]["n_episodes"])
@@ -346,18 +389,29 @@ PAIRS = [("UVA", "DP-C"), ("UVA", "UVA-action"), ("DP-C", "UVA-action")]
 def paired_table(policy: list[tuple[Path, dict[str, Any]]]) -> list[str]:
     """Differences on the same seeds: every method against holding still, and UVA against the
     baselines. Paired, so a difference is measured more tightly than the two intervals suggest."""
+    # methods are paired within one lease (the same data and GPU time), holding still with every group;
+    # evaluations outside a lease form one group
+    groups: dict[str, list[tuple[Path, dict[str, Any]]]] = {}
+    still = [(p, d) for p, d in policy if d.get("method") == "hold still"]
+    for p, d in policy:
+        if d.get("method") != "hold still":
+            lease = _lease_of(p)
+            groups.setdefault(lease[0].name if lease else "", []).append((p, d))
     rows = []
     for task in ("pusht", "pusht_m"):
-        found = {m: s for m in _methods(d for _, d in policy) if (s := _per_seed(policy, m, task))}
-        pairs = [(m, "hold still") for m in found if m != "hold still"] + PAIRS
-        for a, b in pairs:
-            if a in found and b in found:
-                seeds = sorted(set(found[a]) & set(found[b]))
-                r = paired_difference([found[a][k] for k in seeds], [found[b][k] for k in seeds])
-                rows.append(
-                    f"| {task} | {a} − {b} | {r['mean']:+.3f} [{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}] | "
-                    f"{r['n']} | {r['higher']} / {r['lower']} |"
-                )
+        for gname in sorted(groups, key=lambda g: (g != "", g)):
+            members = groups[gname] + still
+            found = {m: s for m in _methods(d for _, d in members) if (s := _per_seed(members, m, task))}
+            pairs = [(m, "hold still") for m in found if m != "hold still"] + PAIRS
+            for a, b in pairs:
+                if a in found and b in found:
+                    seeds = sorted(set(found[a]) & set(found[b]))
+                    r = paired_difference([found[a][k] for k in seeds], [found[b][k] for k in seeds])
+                    where = f" ({gname})" if gname else ""
+                    rows.append(
+                        f"| {task} | {a} − {b}{where} | {r['mean']:+.3f} [{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}] "
+                        f"| {r['n']} | {r['higher']} / {r['lower']} |"
+                    )
     if not rows:
         return []
     return [
@@ -479,13 +533,14 @@ def headline_summary(results: Path) -> dict[str, dict[str, Any]]:
         base = {"card": info.get("card", "?"), "date": info.get("date", "?"), "command": info.get("command", "?")}
         for p in sorted(folder.glob("eval_*/summary.json")):
             d = _load(p)
-            if not d or "mean_score" not in d:
+            if not d or "mean_score" not in d or _ablation(p):
                 continue
             name = HEADLINES.get((d.get("method", "UVA"), d.get("task"), d.get("backend")))
             if name:
                 out[name] = {"value": round(float(d["mean_score"]), 4), **base}
         for r in _lease_rows(folder, info):  # the GPU-minutes of the lease's UVA run, per task
-            if r["variant"] == "uva" and r["gpu_minutes"] is not None:
+            swept = _swept(info["variants"][r["variant"]])
+            if r["method"] == "UVA" and not swept and r["gpu_minutes"] is not None:
                 name = f"{TASK_KEY.get(r['task'], 'pusht')}_uva_gpu_minutes"
                 out[name] = {"value": round(r["gpu_minutes"], 1), **base}
     return out
@@ -572,13 +627,15 @@ def speed_figures(folder: Path) -> dict[str, dict[str, Any]]:
         d = _load(f) or {}
         for r in _rows(f):
             if r.get("envs") == 16384 and r.get("devices", 1) == 1 and d.get("gym_pusht_steps_per_s"):
-                envs.append({**r, "gym": d["gym_pusht_steps_per_s"], "solver": d.get("solver", {}).get(r["dynamics"])})
+                envs.append({**r, "gym": d["gym_pusht_steps_per_s"], "solver": d.get("solver", {}).get(r["dynamics"]),
+                             "walls": (d.get("walls") or {}).get(r["dynamics"])})  # fmt: skip
     if envs:
         best = max(envs, key=lambda r: r["env_steps_per_s"])
         out["env_x_gym_pusht_16384"] = {
             "value": round(best["env_steps_per_s"] / best["gym"], 1),
             "detail": f"{best['env_steps_per_s']:,.0f} env-steps/s (96x96 pixels, {best['dynamics']} dynamics, "
-            f"solver {tuple(best['solver'] or ())}) / gym-pusht {best['gym']:.0f} on the host CPU",
+            f"solver {tuple(best['solver'] or ())}{', ' + best['walls'] + ' walls' if best['walls'] else ''}) / "
+            f"gym-pusht {best['gym']:.0f} on the host CPU",
         }
     return out
 

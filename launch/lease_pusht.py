@@ -174,8 +174,17 @@ def pipeline(a: argparse.Namespace) -> int:
         log.flush()
         procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=HERE)
     _progress("uva_started", time_limit_s=round(uva_s), mem_fraction=frac)
+    stopped: set[str] = set()
     while procs:
         time.sleep(10)
+        # the trainer's time limit counts from its loop, not from its start (imports, VAE load, the final
+        # save: ~40 s on the H200, 2026-12-24, whose evaluations were then killed): stop it on the lease's
+        # clock too. SIGTERM makes it save its step and exit.
+        if left() < a.eval_reserve_s + a.pack_reserve_s:
+            for name, p in procs.items():
+                if name not in stopped and p.poll() is None:
+                    p.terminate()
+                    stopped.add(name)
         for name, p in list(procs.items()):
             if p.poll() is not None:
                 _progress("uva", variant=name, rc=p.returncode, seconds=round(time.time() - ts, 1),
@@ -183,7 +192,7 @@ def pipeline(a: argparse.Namespace) -> int:
                 del procs[name]
         if left() < a.pack_reserve_s:  # never let training eat the pack
             for p in procs.values():
-                p.terminate()
+                p.kill()
 
     evals, ts = {}, time.time()  # every variant's final evaluation at once (the GPU is shared again)
     for name in variants:

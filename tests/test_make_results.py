@@ -219,3 +219,42 @@ def test_speed_summary_ratios_from_the_same_run_and_later_runs_replace(tmp_path)
     assert s["train_step_speedup_frames"]["run"] == "a"  # run b has no frames row
     assert s["policy_speedup_16"]["value"] == 10.0 and s["policy_speedup_100"]["run"] == "a"
     assert s["eval50_warm_s"]["value"] == 5.0
+
+
+def test_swept_variants_listed_but_never_the_methods_figure_and_pairs_stay_within_one_lease(tmp_path):
+    """A lease variant trained with config overrides (a sweep) gets its training-runs row but is not
+    Table 1's figure nor a headline; a task override is not a sweep; paired differences pair methods
+    of one lease only; the cross-simulator check pairs evaluations of the same checkpoint."""
+    mr = _mod()
+    res = tmp_path / "results"
+    _lease(res / "a", "2026-12-21", {"uva": 0.3, "dpc": 0.5})
+    _lease(res / "b", "2026-12-24", {"uva": 0.9})
+    info = json.loads((res / "b" / "run_info.json").read_text())
+    info["variants"]["uva"]["overrides"] = ["--config.model.action_agg_init=he"]
+    (res / "b" / "run_info.json").write_text(json.dumps(info))
+    _lease(res / "m", "2026-12-22", {"uva": 0.2}, task="pusht_m")
+    info = json.loads((res / "m" / "run_info.json").read_text())
+    info["variants"]["uva"]["overrides"] = ["--config.task=pusht_m"]
+    (res / "m" / "run_info.json").write_text(json.dumps(info))
+    assert mr._ablation(res / "b" / "eval_uva" / "summary.json")
+    assert not mr._ablation(res / "m" / "eval_uva" / "summary.json")
+    assert not mr._ablation(res / "a" / "eval_uva" / "summary.json")
+    s = mr.headline_summary(res)
+    assert s["pusht_uva_mean_score"]["value"] == 0.3 and s["pushtm_uva_mean_score"]["value"] == 0.2
+    assert s["pusht_uva_gpu_minutes"]["date"] == "2026-12-21"
+    # two checkpoints of the same method, each evaluated in MJX and one in gym: pairs by checkpoint
+    runs = tmp_path / "runs"
+    _summary(runs / "p1", method="DP-C", checkpoint="/ck1", mean_score=0.4)
+    _summary(runs / "p2", method="DP-C", checkpoint="/ck2", mean_score=0.8, n_episodes=100)
+    _summary(runs / "g1", method="DP-C", checkpoint="/ck1", backend="gym", mean_score=0.45)
+    md = mr.render(mr.collect([res, runs]), [str(res), str(runs)])
+    assert "| UVA | **0.30** [0.40, 0.60] (n=50) (0.98) | **0.20**" in md  # not the swept 0.9
+    assert "**0.90**" in md.split("### Policy learning")[0]  # but listed among the training runs
+    cross = md.split("### Cross-simulator check")[1]
+    assert "| DP-C | pusht | **0.40** [0.40, 0.60] (n=50) | **0.45** [0.40, 0.60] (n=50) | +0.05 |" in cross
+    # per-seed pairs inside one lease
+    for lease, method, scores in (("a", "uva", [0.5, 0.5]), ("a", "dpc", [0.1, 0.1])):
+        rows = [{"seed": 100000 + i, "max_reward": x} for i, x in enumerate(scores)]
+        (res / lease / f"eval_{method}" / "per_seed.json").write_text(json.dumps(rows))
+    md = "\n".join(mr.paired_table(mr.collect([res])["policy"]))
+    assert "| pusht | UVA − DP-C (a) | +0.400 [" in md
