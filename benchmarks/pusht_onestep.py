@@ -69,6 +69,31 @@ def report(dyn: str, res: dict) -> None:
         )
 
 
+def solver_budget(d: dict, iterations: list[int]) -> dict:
+    """pymunk against itself: the next T pose from the full state with ``iterations`` solver
+    iterations vs the recorded one (10), per family over contact steps (position, wall depth)."""
+    import numpy as np
+
+    from uva_jax.evaluation.onestep import _q, wall_depth
+
+    names, contact, out = [str(n) for n in d["family_names"]], d["contacts"] > 0, {}
+    print("\npymunk vs itself, from its full state with more solver iterations than gym-pusht's 10: px, median / p90")
+    for it in iterations:
+        nxt = pt.replay(d, it, progress=False)
+        rows = {}
+        for fi, name in [*enumerate(names), (-1, "all")]:
+            m = contact & ((d["family"] == fi) if fi >= 0 else True)
+            r = {"pos_px": _q(np.linalg.norm(nxt[m, :2] - d["next_block"][m, :2], axis=1))}
+            if name == "wall_jam":
+                r["depth_abs_diff_px"] = _q(np.abs(wall_depth(nxt[m]) - wall_depth(d["next_block"][m])))
+            rows[name] = r
+            extra = f"  depth {r['depth_abs_diff_px']['median']:.2f} / {r['depth_abs_diff_px']['p90']:.2f}" if (
+                "depth_abs_diff_px" in r) else ""  # fmt: skip
+            print(f"x{it:<5}{name:<12}{r['pos_px']['median']:8.3f} / {r['pos_px']['p90']:6.2f}{extra}")
+        out[str(it)] = rows
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=None, help="transitions from data_pipelines.pymunk_transitions")
@@ -78,6 +103,12 @@ def main(argv=None) -> int:
     p.add_argument("--dynamics", default="quasistatic,pymunk", help="comma list (uva_jax.envs.pusht_physics.DYNAMICS)")
     p.add_argument("--solver", action="append", default=[], help="DYN=I,L[,P]: MJX Newton limits (repeatable)")
     p.add_argument("--walls", action="append", default=[], help="DYN=segment|plane: wall geometry (repeatable)")
+    p.add_argument(
+        "--pymunk-iterations",
+        default="",
+        help="comma list: also replay every transition from pymunk's full state with this many solver "
+        "iterations (gym-pusht: 10) and print how far pymunk's own answer moves, per family",
+    )
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     for spec in a.solver:
@@ -106,6 +137,9 @@ def main(argv=None) -> int:
         for name, r in ol.items():
             print(f"{name:<12}" + "".join(f"{k:>5} {q['median']:6.2f} / {q['p90']:6.1f}" for k, q in r.items()))
         out["dynamics"][dyn] = {"one_step": res, "open_loop": ol}
+    iters = [int(x) for x in a.pymunk_iterations.split(",") if x]
+    if iters:
+        out["pymunk_iterations"] = solver_budget(d, iters)
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
     return 0

@@ -184,6 +184,23 @@ def generate(per_family: int, steps: int = 40, seed: int = 0, families=FAMILIES,
     return {k: np.asarray(v) for k, v in rows.items()}
 
 
+def replay(d: dict[str, np.ndarray], iterations: int, progress: bool = False) -> np.ndarray:
+    """pymunk's next T pose (N, 3) from each transition's full state (agent, T and the T's velocity)
+    in a fresh space whose solver runs ``iterations`` (gym-pusht keeps Chipmunk's 10): how much
+    pymunk's own answer depends on its solver budget (it has no warm-started impulses either)."""
+    from tqdm import tqdm
+
+    if iterations < 1:
+        raise ValueError(f"pymunk iterations must be >= 1 (got {iterations})")
+    env, out = _env(), np.zeros((len(d["t"]), 3))
+    for i in tqdm(range(len(d["t"])), desc=f"pymunk x{iterations}", disable=not progress):
+        _put(env, d["agent_pos"][i], d["agent_vel"][i], d["block"][i], d["block_vel"][i])
+        env.space.iterations = int(iterations)
+        env.step(np.asarray(d["action"][i], np.float64))
+        out[i] = _state(env)[2]
+    return out
+
+
 def load(path: str | Path) -> dict[str, np.ndarray]:
     """Transitions written by :func:`main`; a clear error names a missing field."""
     with np.load(path) as z:

@@ -45,12 +45,14 @@ def test_pymunk_dynamics_one_step_errors_at_pymunks_floor(data):
     new = onestep_errors(data, dynamics="pymunk")
     old = onestep_errors(data, dynamics="quasistatic")
     assert new["all"]["floor_pos_px"]["median"] < 0.2  # the data: pymunk's floor, 0.149
-    assert new["all"]["pos_px_true_vel"]["median"] < 0.08  # measured 0.057 (0.047 on 7,607 contact steps)
-    assert new["all"]["pos_px"]["median"] < 0.3  # measured 0.22
+    assert new["all"]["pos_px_true_vel"]["median"] < 0.07  # measured 0.051 (0.043 on 7,607 contact steps)
+    assert new["all"]["pos_px"]["median"] < 0.3  # measured 0.25
     assert new["all"]["pos_px"]["median"] < 0.25 * old["all"]["pos_px"]["median"]  # 1.46 quasi-static
     for fam in ("sweep_dp", "sweep_gym", "exit_return"):
-        assert new[fam]["pos_px_true_vel"]["median"] < 0.1, fam  # 0.04 / 0.06 / 0.06
-        assert new[fam]["pos_px"]["median"] < 0.4, fam  # 0.14 / 0.15 / 0.31 (floor 0.07 / 0.14 / 0.36)
+        assert new[fam]["pos_px_true_vel"]["median"] < 0.07, fam  # 0.046 / 0.050 / 0.052
+        # the issue's bar: within 1.25x pymunk's own floor (+ 0.05 px for this small set's noise):
+        # 0.08 / 0.15 / 0.40 against floors 0.07 / 0.14 / 0.36
+        assert new[fam]["pos_px"]["median"] < 1.25 * new[fam]["floor_pos_px"]["median"] + 0.05, fam
         assert new[fam]["pos_px"]["p90"] < 2.5, fam
     push = new["overlap"]["first_push_px"]
     assert abs(push["ours"]["median"] / push["pymunk"]["median"] - 1) < 0.15  # 14.6 vs 14.2 px (old: 31.0)
@@ -139,3 +141,29 @@ def test_solver_passes_equal_looped_newton_iterations():
     with pytest.raises(ValueError, match=r"passes > 1 needs dynamics 'pymunk' and iterations 1"):
         phys.set_solver("quasistatic", 1, 1, 2)
     assert phys.SOLVER["pymunk"] == saved
+
+
+def test_pymunk_replay_from_its_full_state_reproduces_its_next_state(data):
+    """A fresh pymunk space given the full state (the T's velocity too) and gym-pusht's 10 solver
+    iterations lands where the recorded step did (no warm-started impulses: a few contact steps
+    differ); more iterations move pymunk's own answer most in wall jams."""
+    nxt = pt.replay(data, 10)
+    err = np.linalg.norm(nxt[:, :2] - data["next_block"][:, :2], axis=1)
+    assert np.median(err) < 0.01
+    with pytest.raises(ValueError, match="iterations must be >= 1"):
+        pt.replay(data, 0)
+
+
+def test_agent_and_wall_contacts_take_their_own_parameters():
+    """Each contact pair takes the agent's or the wall's solref / solimp (geom priority over the T)."""
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_string(phys.pusht_xml("pymunk"))
+    agent = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "agent")
+    bar = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "bar")
+    wall = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "wall_left")
+    assert m.geom_priority[agent] == m.geom_priority[wall] == 1 > m.geom_priority[bar]
+    assert m.geom_solimp[agent, 0] == phys.PYMUNK_IMPEDANCE["agent"]
+    assert m.geom_solimp[wall, 0] == phys.PYMUNK_IMPEDANCE["wall"]
+    np.testing.assert_allclose(-m.geom_solref[agent], phys.pymunk_solref(phys.PYMUNK_IMPEDANCE["agent"]), rtol=1e-6)
+    np.testing.assert_allclose(phys.pymunk_solref(0.99), (606.4701, 100.0), rtol=1e-6)

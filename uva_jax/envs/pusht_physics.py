@@ -14,8 +14,10 @@
     the solve), keeping the solved velocity for the next sub-step. The contacts are Chipmunk's
     solve written as MuJoCo's (``PYMUNK_SOLREF``): it removes the approaching normal velocity
     exactly (damping ``1 / dt``) and corrects Chipmunk's collision bias of a penetration per
-    sub-step (``1 - (1 - 0.1)^(60 dt)``, 6.1 %), at impedance 0.99. Checked on gym-pusht
-    transitions (``benchmarks/pusht_onestep.py``; docs/RESULTS.md "One-step contact dynamics").
+    sub-step (``1 - (1 - 0.1)^(60 dt)``, 6.1 %), at impedance 0.995 for agent-T contacts and
+    0.99 for T-wall contacts (``PYMUNK_IMPEDANCE``; each pair takes the agent's or the wall's
+    parameters by geom priority). Checked on gym-pusht transitions (``benchmarks/pusht_onestep.py``;
+    docs/RESULTS.md "One-step contact dynamics").
   - ``"quasistatic"`` (``PushTConfig(dynamics="quasistatic")``, the default until 2026-12-22): the
     T's velocity is zeroed before every sub-step and MuJoCo integrates it after the solve;
     ``solref = (0.02, 1)``, ``solimp = (0.9, 0.95, 1 px)``.
@@ -52,15 +54,30 @@ DEFAULT_DYNAMICS = "pymunk"  # PushTConfig.dynamics
 # The old fit (-607, -107) was tuned from a T at rest and overshot the velocity by 7 % to make up
 # for the velocity pymunk carries: 0.151 px median error from pymunk's full state, now 0.049
 # (docs/RESULTS.md "Chipmunk's solve written as MuJoCo's", 2026-12-24).
-PYMUNK_IMPEDANCE = 0.99
+# Agent-T contacts stiffer than T-wall ones: the kinematic agent imposes its velocity on the T (one
+# body moves, Chipmunk's solve converges), while a T jammed between the agent and a wall is a
+# compromise of Chipmunk's 10 iterations. Fitted on one pymunk set, checked on two held-out seeds:
+# agent 0.99 -> 0.995 takes the full-state one-step error from 0.049 to 0.043 px median (every
+# family <= 0.047) and leaves the jams within their goal (docs/RESULTS.md "Agent-T and T-wall
+# contacts", 2026-12-24).
+PYMUNK_IMPEDANCE = {"agent": 0.995, "wall": 0.99}
 PYMUNK_BIAS = 1.0 - 0.9 ** (60.0 * geo.SIM_DT)
-PYMUNK_SOLREF = (PYMUNK_IMPEDANCE * PYMUNK_BIAS / geo.SIM_DT**2, 1.0 / geo.SIM_DT)  # (k, b): 606.47, 100
-CONTACT = {  # (solref, solimp) of every geom per dynamics
-    "pymunk": (
-        f"{-PYMUNK_SOLREF[0]:.4f} {-PYMUNK_SOLREF[1]:.4f}",
-        f"{PYMUNK_IMPEDANCE} {PYMUNK_IMPEDANCE} 0.001 0.5 2",
-    ),
-    "quasistatic": ("0.02 1", "0.9 0.95 0.001 0.5 2"),
+
+
+def pymunk_solref(impedance: float) -> tuple[float, float]:
+    """MuJoCo's direct (k, b) for Chipmunk's solve at this impedance: (606.47, 100) at 0.99."""
+    return impedance * PYMUNK_BIAS / geo.SIM_DT**2, 1.0 / geo.SIM_DT
+
+
+def _contact(impedance: float) -> tuple[str, str]:
+    k, b = pymunk_solref(impedance)
+    return f"{-k:.4f} {-b:.4f}", f"{impedance} {impedance} 0.001 0.5 2"
+
+
+PYMUNK_SOLREF = pymunk_solref(PYMUNK_IMPEDANCE["wall"])
+CONTACT = {  # (solref, solimp) per dynamics and geom role: a contact takes its agent's or wall's (priority)
+    "pymunk": {role: _contact(d) for role, d in PYMUNK_IMPEDANCE.items()},
+    "quasistatic": {role: ("0.02 1", "0.9 0.95 0.001 0.5 2") for role in ("agent", "wall")},
 }
 # Newton solver (iterations, ls_iterations, passes) per dynamics. Read when a model is first built
 # (``pusht_model`` caches it): benchmarks that compare settings call ``set_solver`` before any env is
@@ -81,14 +98,15 @@ PUSHT_XML = f"""
     <flag eulerdamp="disable"/>
   </option>
   <default>
-    <geom condim="1" solref="{{solref}}" solimp="{{solimp}}"/>
+    <geom condim="1"/>
   </default>
   <worldbody>
 {{walls}}
     <body name="agent">
       <joint name="agent_x" type="slide" axis="1 0 0"/>
       <joint name="agent_y" type="slide" axis="0 1 0"/>
-      <geom name="agent" type="sphere" size="{geo.AGENT_RADIUS * PX}" mass="1000" contype="2" conaffinity="0"/>
+      <geom name="agent" type="sphere" size="{geo.AGENT_RADIUS * PX}" mass="1000" contype="2" conaffinity="0"
+            {{agent_contact}}/>
     </body>
     <body name="block">
       <joint name="block_x" type="slide" axis="1 0 0"/>
@@ -114,8 +132,13 @@ WALLS = {"pymunk": "segment", "quasistatic": "plane"}
 _WALL_NAMES = ("left", "top", "right", "bottom")  # geo.WALL_SEGMENTS order
 
 
-def _wall_geoms(kind: str) -> str:
-    attrs = 'contype="0" conaffinity="1"'
+def _contact_attrs(dynamics: str, role: str) -> str:
+    solref, solimp = CONTACT[dynamics][role]
+    return f'solref="{solref}" solimp="{solimp}" priority="1"'
+
+
+def _wall_geoms(kind: str, contact: str = "") -> str:
+    attrs = f'contype="0" conaffinity="1" {contact}'.rstrip()
     lo, hi = geo.WALL_INNER_LO * PX, geo.WALL_INNER_HI * PX
     mid = (lo + hi) / 2
     planes = {
@@ -166,10 +189,9 @@ def _check(dynamics: str) -> None:
 
 def pusht_xml(dynamics: str = DEFAULT_DYNAMICS) -> str:
     _check(dynamics)
-    solref, solimp = CONTACT[dynamics]
     it, ls, _ = SOLVER[dynamics]
-    xml = PUSHT_XML.replace("{solref}", solref).replace("{solimp}", solimp)
-    xml = xml.replace("{walls}", _wall_geoms(WALLS[dynamics]))
+    xml = PUSHT_XML.replace("{agent_contact}", _contact_attrs(dynamics, "agent"))
+    xml = xml.replace("{walls}", _wall_geoms(WALLS[dynamics], _contact_attrs(dynamics, "wall")))
     return xml.replace("{iterations}", str(it)).replace("{ls_iterations}", str(ls))
 
 
