@@ -74,15 +74,16 @@ def solver_budget(d: dict, iterations: list[int]) -> dict:
     iterations vs the recorded one (10), per family over contact steps (position, wall depth)."""
     import numpy as np
 
-    from uva_jax.evaluation.onestep import _q, wall_depth
+    from uva_jax.evaluation.onestep import _q, family_masks, wall_depth
 
-    names, contact, out = [str(n) for n in d["family_names"]], d["contacts"] > 0, {}
-    print("\npymunk vs itself, from its full state with more solver iterations than gym-pusht's 10: px, median / p90")
+    contact, out = d["contacts"] > 0, {}
+    print("\npymunk vs itself, from its full state in a fresh space with N solver iterations (gym-pusht: 10): "
+          "px, median / p90")  # fmt: skip
     for it in iterations:
         nxt = pt.replay(d, it, progress=False)
         rows = {}
-        for fi, name in [*enumerate(names), (-1, "all")]:
-            m = contact & ((d["family"] == fi) if fi >= 0 else True)
+        for name, fam in family_masks(d):
+            m = contact & fam
             r = {"pos_px": _q(np.linalg.norm(nxt[m, :2] - d["next_block"][m, :2], axis=1))}
             if name == "wall_jam":
                 r["depth_abs_diff_px"] = _q(np.abs(wall_depth(nxt[m]) - wall_depth(d["next_block"][m])))

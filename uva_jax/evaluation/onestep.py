@@ -85,6 +85,12 @@ def _q(x: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90))}
 
 
+def family_masks(d: dict[str, np.ndarray]) -> list[tuple[str, np.ndarray]]:
+    """``(name, mask over the transitions)`` per case family, then ``("all", every transition)``."""
+    names = [str(n) for n in d["family_names"]]
+    return [(n, d["family"] == i) for i, n in enumerate(names)] + [("all", np.ones(len(d["t"]), bool))]
+
+
 def onestep_errors(
     d: dict[str, np.ndarray], ours_next: np.ndarray | None = None, dynamics: str = "pymunk"
 ) -> dict[str, dict[str, Any]]:
@@ -94,12 +100,10 @@ def onestep_errors(
     ours = mjx_next_block(d, dynamics) if ours_next is None else ours_next
     ours_tv = mjx_next_block(d, dynamics, true_velocity=True) if ours_next is None and dynamics == "pymunk" else None
     true, floor = d["next_block"], d["floor_next"]
-    names = [str(n) for n in d["family_names"]]
     contact = d["contacts"] > 0
     moving = np.linalg.norm(d["block_vel"][:, :2], axis=1) > 1.0
     out: dict[str, dict[str, Any]] = {}
-    groups = [(n, d["family"] == i) for i, n in enumerate(names)] + [("all", np.ones(len(true), bool))]
-    for name, fam in groups:
+    for name, fam in family_masks(d):
         m = fam & contact
         r: dict[str, Any] = {
             "n_contact": int(m.sum()),
