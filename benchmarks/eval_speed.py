@@ -58,6 +58,7 @@ class Timed:
 
     def __init__(self, policy):
         self.policy, self.seconds, self.calls = policy, 0.0, 0
+        self.accepts_device_arrays = getattr(policy, "accepts_device_arrays", False)  # the runner reads it
 
     def __call__(self, params, obs_history, key):
         t0 = time.perf_counter()
@@ -99,6 +100,11 @@ def main(argv=None) -> int:
     p.add_argument("--dtypes", default="bf16")
     p.add_argument("--steps", default="100", help="action-diffusion step counts")
     p.add_argument("--policies", default="stateless,streaming")
+    p.add_argument(
+        "--history",
+        default="device",
+        help="where the runner keeps the observation history: device (jax arrays), host (numpy), or both",
+    )
     p.add_argument("--warm", type=int, default=2, help="warm evaluations after the cold one")
     p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
     p.add_argument("--compilation-cache", default=None)
@@ -152,11 +158,16 @@ def main(argv=None) -> int:
                     rp = StreamingPolicy(pol).runner_policy()
                 else:
                     raise SystemExit(f"--policies: unknown {kind_!r} (stateless | streaming)")
-                print(f"  {args.config} {dname} {steps} steps {kind_}", file=sys.stderr)
-                r = run_row(backend, rp, init, seeds, rc, args.warm)
-                rows.append({"config": args.config, "dtype": dname, "steps": steps, "policy": kind_, **r})
-                print(f"  {rows[-1]}", file=sys.stderr)
-                dump()
+                for where in csv(args.history):
+                    if where not in ("device", "host"):
+                        raise SystemExit(f"--history: unknown {where!r} (device | host)")
+                    rcw = dataclasses.replace(rc, device_history=where == "device")
+                    print(f"  {args.config} {dname} {steps} steps {kind_}, history on {where}", file=sys.stderr)
+                    r = run_row(backend, rp, init, seeds, rcw, args.warm)
+                    row = {"config": args.config, "dtype": dname, "steps": steps, "policy": kind_, "history": where}
+                    rows.append({**row, **r})
+                    print(f"  {rows[-1]}", file=sys.stderr)
+                    dump()
             del pol
 
     print(
@@ -164,12 +175,12 @@ def main(argv=None) -> int:
         f" | {args.dynamics} dynamics, solver {phys.SOLVER[args.dynamics]}"
     )
     print(
-        f"{'dtype':<6}{'steps':>6}  {'policy':<10}{'cold s':>8}{'warm s':>8}{'policy s':>10}{'env s':>7}"
+        f"{'dtype':<6}{'steps':>6}  {'policy':<10}{'history':<8}{'cold s':>8}{'warm s':>8}{'policy s':>10}{'env s':>7}"
         f"{'calls':>6}{'ms/call':>9}"
     )
     for r in rows:
         print(
-            f"{r['dtype']:<6}{r['steps']:>6}  {r['policy']:<10}{r['cold_s']:>8.2f}{r['warm_s']:>8.2f}"
+            f"{r['dtype']:<6}{r['steps']:>6}  {r['policy']:<10}{r['history']:<8}{r['cold_s']:>8.2f}{r['warm_s']:>8.2f}"
             f"{r['policy_s']:>10.2f}{r['env_s']:>7.2f}{r['calls']:>6}{r['per_call_ms']:>9.1f}"
         )
     dump()

@@ -1,5 +1,7 @@
 """The vectorised runner's protocol (history padding, chunking, scoring) on a fake backend."""
 
+import dataclasses
+
 import jax
 import numpy as np
 
@@ -95,3 +97,43 @@ def test_mjx_pusht_scripted_perfect_and_zero_policies():
     r0 = np.asarray([float(coverage.reward(b, geo.GOAL_POSE)) for b in block])
     assert np.all(res0.max_reward >= r0 - 1e-4) and np.all(res0.max_reward <= r0 + 0.1), (res0.max_reward, r0)
     assert not res0.success.any()
+
+
+def test_mjx_device_history_equals_the_host_history():
+    """A policy marked ``accepts_device_arrays`` gets the MJX runner's history as jax arrays: the
+    same values as the numpy history (so the same episodes), and videos still come back."""
+    from uva_jax.envs import samplers
+    from uva_jax.envs.pusht import make_pusht
+    from uva_jax.evaluation.backends import MJXBackend
+
+    seeds = [100002, 100003]
+    init = samplers.states_for_seeds(seeds)
+    backend = MJXBackend(make_pusht("pusht"), shard=False)  # one device holds the history
+    seen: dict[str, list] = {"device": [], "host": []}
+
+    def policy(params, hist, key):  # moves right from the newest position, records the history it saw
+        where = "device" if isinstance(hist["pixels"], jax.Array) else "host"
+        seen[where].append({k: np.asarray(v) for k, v in hist.items()})
+        pos = np.asarray(hist["agent_pos"])[:, -1:]
+        return np.repeat(pos + np.array([6.0, -3.0], np.float32), 4, axis=1)
+
+    policy.accepts_device_arrays = True
+    cfg = RunnerConfig(n_obs_steps=3, n_action_steps=4, max_steps=12, n_video=1, progress=False)
+    dev = evaluate(backend, policy, None, init, jax.random.key(0), seeds=seeds, config=cfg)
+    host = evaluate(
+        backend,
+        policy,
+        None,
+        init,
+        jax.random.key(0),
+        seeds=seeds,
+        config=dataclasses.replace(cfg, device_history=False),
+    )
+    assert len(seen["device"]) == len(seen["host"]) == 3
+    for a, b in zip(seen["device"], seen["host"], strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    np.testing.assert_array_equal(dev.max_reward, host.max_reward)
+    np.testing.assert_array_equal(dev.videos[0], host.videos[0])
+    assert dev.videos[0].shape == (13, 96, 96, 3)

@@ -8,7 +8,13 @@ from conftest import ROOT, perturb_heads, tiny_model_config
 
 from uva_jax.data.transforms import MinMaxNormalizer
 from uva_jax.serving.exported import ObsLayout
-from uva_jax.serving.policy import Policy, StreamingPolicy, enable_compilation_cache, window_from_config
+from uva_jax.serving.policy import (
+    Policy,
+    StreamingPolicy,
+    enable_compilation_cache,
+    host_key_data,
+    window_from_config,
+)
 
 NORM = MinMaxNormalizer.from_min_max([0.0, 0.0], [512.0, 512.0])  # PushT-like env units
 
@@ -182,6 +188,37 @@ def test_streaming_runner_policy_equals_stateless_and_encodes_only_new_frames(se
         run(None, {"pixels": other[:, :2]}, key)
 
 
+def test_runner_policies_on_a_device_history_equal_the_host_path(setup):
+    """The MJX runner may keep its history on the device (jax arrays): the stateless and the
+    streaming runner policies then give the host path's actions, the streaming one still encodes
+    only new frames (its continuation check runs on the device), and a device stream followed by
+    a host history starts over."""
+    _, _, pol = setup
+    sp = StreamingPolicy(pol)
+    run, ref = sp.runner_policy(), pol.runner_policy()
+    assert run.accepts_device_arrays and ref.accepts_device_arrays
+    seq = frames((9, 3, 32, 32, 3), seed=7)
+    hist = np.repeat(seq[0][:, None], 4, axis=1)
+    encoded = []
+    for c in range(4):
+        key = jax.random.fold_in(jax.random.key(4), c)
+        want = ref(None, {"pixels": hist}, key)
+        close(ref(None, {"pixels": jax.numpy.asarray(hist)}, key), want)
+        close(run(None, {"pixels": jax.numpy.asarray(hist)}, key), want)
+        encoded.append(sp.last_encoded)
+        np.testing.assert_array_equal(sp.history(), hist)
+        hist = np.concatenate([hist, seq[1 + 2 * c : 3 + 2 * c].transpose(1, 0, 2, 3, 4)], axis=1)[:, -4:]
+    assert encoded == [2, 1, 1, 1]
+    key = jax.random.key(11)
+    other = frames((3, 4, 32, 32, 3), seed=8)
+    close(run(None, {"pixels": jax.numpy.asarray(other)}, key), ref(None, {"pixels": other}, key))
+    assert sp.last_encoded == 2
+    close(run(None, {"pixels": other}, key), ref(None, {"pixels": other}, key))  # host history: starts over
+    assert sp.last_encoded == 2
+    with pytest.raises(ValueError, match=r"device array.*\(3, 4, 32, 32, 1\)"):
+        pol.infer({"pixels": jax.numpy.zeros((3, 4, 32, 32, 1), jax.numpy.uint8)})
+
+
 def test_enable_compilation_cache(tmp_path):
     old = jax.config.jax_compilation_cache_dir
     try:
@@ -209,3 +246,16 @@ def test_bf16_policy_holds_cast_params_and_matches_in_program_cast(setup):
     np.testing.assert_array_equal(pol.infer({"pixels": x}, key=5)["actions"], a)
     # float32 policies keep the float32 params (no copy)
     assert jax.tree.leaves(Policy(model, params, {"action": NORM}, **window).params)[0].dtype == np.float32
+
+
+def test_host_key_data_is_the_device_key_data():
+    """Int seeds become key data on the host, equal to ``jax.random.key(seed)``'s (no device
+    program per call); typed keys and device arrays are left to ``as_key``."""
+    for seed in (0, 1, 7, 123456, 2**31 - 1, 2**31, 2**32 - 1, 2**33 + 5, -1, -5, np.int64(9)):
+        got = host_key_data(seed)
+        assert got is not None and got.dtype == np.uint32
+        np.testing.assert_array_equal(got, np.asarray(jax.random.key_data(jax.random.key(seed))), err_msg=str(seed))
+    raw = np.array([3, 4], np.uint32)
+    assert host_key_data(raw) is raw
+    assert host_key_data(jax.random.key(0)) is None and host_key_data(True) is None
+    assert host_key_data(np.zeros(3, np.uint32)) is None

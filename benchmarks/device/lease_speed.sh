@@ -115,6 +115,13 @@ stage() {
     latency_b50) run latency_b50 260 python benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 50 \
       --steps 100 --no-video --breakdown --breakdown-batch 50 --profile /tmp/prof_b50 --profile-batch 50 \
       --compilation-cache "$CACHE" --json "$D/policy_latency_b50.json" ;;
+    # session 23 (2026-12-24): host-built PRNG keys (no key program per call), AOT streaming programs, and the
+    # runner's history on the device; the host-history rows are the before, in the same run
+    eval50_hist) run eval50_hist 330 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
+      --steps 100 --policies streaming,stateless --history device,host --warm 2 --compilation-cache "$CACHE" \
+      --json "$D/eval_speed_hist.json" ;;
+    hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
+      --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;
   esac
 }

@@ -63,9 +63,14 @@ class MJXBackend:
         return jax.tree_util.tree_map(np.asarray, self.state.obs)
 
     def step_chunk(self, actions: np.ndarray):
+        obs, rew, done, cov = self.step_chunk_device(actions)
+        return jax.tree_util.tree_map(np.asarray, obs), rew, done, cov
+
+    def step_chunk_device(self, actions: np.ndarray):
+        """``step_chunk`` with the observations left on the device (jax arrays, (N, k, ...)); the
+        rewards / done / coverage come back as numpy."""
         self.state, obs, rew, done, cov = self._chunk(self.state, self._place(np.asarray(actions, np.float32)))
-        to_np = lambda t: jax.tree_util.tree_map(np.asarray, t)  # noqa: E731
-        return to_np(obs), np.asarray(rew), np.asarray(done) > 0, np.asarray(cov)
+        return obs, np.asarray(rew), np.asarray(done) > 0, np.asarray(cov)
 
 
 class GymPushTBackend:

@@ -9,11 +9,17 @@ observation at reset), is called every ``n_action_steps`` env steps, and the fir
 A policy is any ``(params, obs_history, key) -> action_chunk`` with ``obs_history`` a dict of
 arrays (N, n_obs_steps, ...) and the chunk (N, >= n_action_steps, 2) in env units (pixels), so UVA,
 baselines, replay and remote policies plug in the same way.
+
+The history is numpy, except for a policy marked ``accepts_device_arrays`` (the serving policies'
+``runner_policy()``) on a backend with ``step_chunk_device`` (MJX): the history then stays on the
+device as jax arrays and only actions, rewards and the video episodes' frames cross to the host
+(at 50 envs and 256 px, 8 steps of frames are ~80 MB per call).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -21,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from uva_jax.utils.progress import StepBar
@@ -37,6 +44,7 @@ class RunnerConfig:
     n_video: int = 4  # rollout videos of the first k episodes
     video_fps: int = 10
     progress: bool = True
+    device_history: bool = True  # keep the history on the device where the policy and backend allow it
 
 
 @dataclasses.dataclass
@@ -137,7 +145,16 @@ def evaluate(
     seeds = list(range(n)) if seeds is None else list(seeds)
     obs = backend.reset(np.asarray(init_states), goals)
     keys = [k for k in config.obs_keys if k in obs]
-    hist = {k: np.repeat(obs[k][:, None], config.n_obs_steps, axis=1) for k in keys}
+    on_device = (
+        config.device_history
+        and bool(getattr(policy, "accepts_device_arrays", False))
+        and hasattr(backend, "step_chunk_device")
+        and (jax.local_device_count() == 1 or not getattr(backend, "shard", True))  # one device holds it all
+    )
+    if on_device:
+        hist = _device_history({k: obs[k] for k in keys}, config.n_obs_steps)
+    else:
+        hist = {k: np.repeat(obs[k][:, None], config.n_obs_steps, axis=1) for k in keys}
     max_reward = np.zeros(n, np.float32)
     success = np.zeros(n, bool)
     steps = np.zeros(n, np.int32)
@@ -155,14 +172,19 @@ def evaluate(
         if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[1] < k or chunk.shape[2] != 2:
             raise ValueError(f"policy returned actions of shape {chunk.shape}; expected ({n}, >={k}, 2)")
         was_done = success.copy()
-        obs_seq, rew, done, _ = backend.step_chunk(chunk[:, :k])
+        if on_device:
+            obs_seq, rew, done, _ = backend.step_chunk_device(chunk[:, :k])
+            hist = _roll_history(hist, {k_: obs_seq[k_] for k_ in keys}, config.n_obs_steps)
+            obs_seq = {"pixels": np.asarray(obs_seq["pixels"][:nv])} if nv else {}
+        else:
+            obs_seq, rew, done, _ = backend.step_chunk(chunk[:, :k])
+            for key_ in keys:
+                hist[key_] = np.concatenate([hist[key_], obs_seq[key_]], axis=1)[:, -config.n_obs_steps :]
         max_reward = np.maximum(max_reward, rew.max(1))
         success |= done.any(1)
         # steps until (and including) the first success, or all k
         first = np.where(done.any(1), done.argmax(1) + 1, k)
         steps += np.where(was_done, 0, first).astype(np.int32)
-        for key_ in keys:
-            hist[key_] = np.concatenate([hist[key_], obs_seq[key_]], axis=1)[:, -config.n_obs_steps :]
         for i in range(nv):
             if not was_done[i]:
                 videos[i].extend(obs_seq["pixels"][i, : first[i]])
@@ -172,6 +194,18 @@ def evaluate(
             break
     bar.close()
     return EvalResult(seeds, max_reward, success, steps, [np.stack(v) for v in videos])
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _device_history(obs: dict[str, Any], n: int) -> dict[str, jax.Array]:
+    """The reset history on the device: each first observation repeated ``n`` times."""
+    return {k: jnp.repeat(jnp.asarray(v)[:, None], n, axis=1) for k, v in obs.items()}
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _roll_history(hist: dict[str, jax.Array], new: dict[str, jax.Array], n: int) -> dict[str, jax.Array]:
+    """The last ``n`` steps of history + the chunk's observations, on the device (one program)."""
+    return {k: jnp.concatenate([hist[k], new[k].astype(hist[k].dtype)], axis=1)[:, -n:] for k in hist}
 
 
 # ---- simple policies ---------------------------------------------------------------------------

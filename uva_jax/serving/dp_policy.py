@@ -129,7 +129,7 @@ class DPPolicy(Policy):
         self._compiled: dict[Any, Any] = {}
         self._lock = threading.Lock()
         self._calls = 0
-        self._base_key = jax.random.key(int.from_bytes(os.urandom(4), "little"))
+        self._base_seed = int.from_bytes(os.urandom(4), "little")
 
     def runner_policy(self) -> Callable[[Any, Mapping[str, np.ndarray], jax.Array], np.ndarray]:
         """``(params, obs_history, key) -> actions`` for the runner (its ``params`` are ignored)."""

@@ -24,6 +24,7 @@ saved in the checkpoint meta); its stats are applied inside the program with the
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import threading
 import time
@@ -126,6 +127,31 @@ def as_key(key: Any) -> jax.Array:
     return jax.random.wrap_key_data(kd)
 
 
+def host_key_data(key: Any) -> np.ndarray | None:
+    """``jax.random.key_data(as_key(key))`` built on the host, or None where only the device can.
+
+    An int seed under the default ``threefry2x32`` impl gives the data ``jax.random.key(seed)``
+    has, ``[seed >> 32, seed & 0xFFFFFFFF]`` (the high word is 0 without x64), and uint32 key
+    data is itself. A program that takes this data and wraps it (``jax.random.wrap_key_data``)
+    runs with the key of ``as_key(key)`` without the separate device dispatch that building a key
+    costs (~1 ms of a 9 ms B = 1 policy call on an H100). Typed keys and other impls: None."""
+    if isinstance(key, (bool, np.bool_)):
+        return None
+    if isinstance(key, (int, np.integer)):
+        if str(jax.config.jax_default_prng_impl) != "threefry2x32":
+            return None
+        seed = int(key)
+        if jax.config.jax_enable_x64:
+            if not -(2**63) <= seed < 2**63:
+                return None
+            seed %= 2**64
+            return np.array([seed >> 32, seed & 0xFFFFFFFF], np.uint32)
+        return np.array([0, seed % 2**32], np.uint32)
+    if isinstance(key, np.ndarray) and key.dtype == np.uint32 and key.shape == (2,):
+        return key
+    return None
+
+
 def _with_dtype(model: Any, dtype: Any) -> Any:
     if dtype is None:
         return model
@@ -203,7 +229,7 @@ class Policy:
         self._compiled: dict[Any, Any] = {}
         self._lock = threading.Lock()  # compile once even when a server calls infer from several threads
         self._calls = 0
-        self._base_key = jax.random.key(int.from_bytes(os.urandom(4), "little"))
+        self._base_seed = int.from_bytes(os.urandom(4), "little")
 
     @property
     def params(self) -> Any:
@@ -253,15 +279,26 @@ class Policy:
 
     # ---- inference ---------------------------------------------------------------------------
     def _key(self, key: Any) -> jax.Array:
+        """The typed key of a call (``key`` None: a fresh one)."""
+        k = self._key_input(key)
+        return jax.random.wrap_key_data(jnp.asarray(k)) if isinstance(k, np.ndarray) else k
+
+    def _key_input(self, key: Any) -> jax.Array | np.ndarray:
+        """What a compiled program takes for ``key``: host uint32 key data where it can be built on
+        the host (:func:`host_key_data`; ``key`` None: ``[base seed, call count]``, a fresh key per
+        call), else the typed key (``as_key``)."""
         if key is None:
             with self._lock:
-                key = jax.random.fold_in(self._base_key, self._calls)
+                n = self._calls
                 self._calls += 1
-        return as_key(key)
+            return np.array([self._base_seed, n % 2**32], np.uint32)
+        data = host_key_data(key)
+        return data if data is not None else as_key(key)
 
-    def compiled(self, inputs: Mapping[str, Any], key: jax.Array) -> tuple[Any, float]:
-        """The AOT-compiled program for these input shapes (compiling it on first use): (fn, compile ms)."""
-        sig = (tuple((k, np.shape(v), str(np.asarray(v).dtype)) for k, v in sorted(inputs.items())), str(key.dtype))
+    def compiled(self, inputs: Mapping[str, Any], key: jax.Array | np.ndarray) -> tuple[Any, float]:
+        """The AOT-compiled program for these input shapes (compiling it on first use): (fn, compile ms).
+        ``key``: a typed key, or uint32 key data (2,) that the program wraps (``_key_input``)."""
+        sig = (tuple((k, np.shape(v), str(v.dtype)) for k, v in sorted(inputs.items())), str(key.dtype))
         fn = self._compiled.get(sig)
         if fn is not None:
             return fn, 0.0
@@ -270,8 +307,18 @@ class Policy:
                 return self._compiled[sig], 0.0
             t0 = time.perf_counter()
             treedef, program = self._treedef, self.program
-            flat = jax.jit(lambda leaves, x, k: program(jax.tree.unflatten(treedef, leaves), x, k))
-            fn = flat.lower(self._leaves, dict(inputs), key).compile()
+            raw = not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+
+            lay = self.layout
+            pick = list(lay.history_indices)
+
+            def run(leaves, x, k):
+                k = jax.random.wrap_key_data(k) if raw else k
+                if x["history_frames"].shape[1] != lay.n_history:  # a whole device history: pick here
+                    x = {**x, "history_frames": x["history_frames"][:, pick]}
+                return program(jax.tree.unflatten(treedef, leaves), x, k)
+
+            fn = jax.jit(run).lower(self._leaves, dict(inputs), key).compile()
             self._compiled[sig] = fn
             return fn, (time.perf_counter() - t0) * 1e3
 
@@ -283,7 +330,7 @@ class Policy:
             inputs = {"history_frames": np.zeros((b, self.layout.n_history, s, s, c), np.uint8)}
             for name, shape in self.layout.extras:
                 inputs[name] = np.zeros((b, *shape), np.float32)
-            out[b] = self.compiled(inputs, jax.random.key(0))[1]
+            out[b] = self.compiled(inputs, self._key_input(0))[1]
         return out
 
     def infer(self, obs: Mapping[str, Any], key: Any = None) -> dict[str, Any]:
@@ -292,8 +339,11 @@ class Policy:
 
         ``key``: int seed, ``jax.random.key`` or uint32 key data; None: a fresh key per call."""
         t0 = time.perf_counter()
-        inputs, batched = self.layout.prepare(obs)
-        key = self._key(key)
+        if isinstance(obs, Mapping) and isinstance(obs.get("pixels"), jax.Array):
+            inputs, batched = self._device_inputs(obs)
+        else:
+            inputs, batched = self.layout.prepare(obs)
+        key = self._key_input(key)
         fn, compile_ms = self.compiled(inputs, key)
         t1 = time.perf_counter()
         out = fn(self._leaves, inputs, key)
@@ -303,6 +353,27 @@ class Policy:
         if compile_ms:
             timing["compile_ms"] = compile_ms
         return {"actions": actions if batched else actions[0], "timing": timing}
+
+    def _device_inputs(self, obs: Mapping[str, Any]) -> tuple[dict[str, Any], bool]:
+        """``layout.prepare`` for a batch of frames already on a device (the MJX runner's history):
+        the same checks, no copy to the host; the program picks the model's frames itself."""
+        lay = self.layout
+        px, s, c = obs["pixels"], lay.image_size, lay.channels
+        ts = sorted({lay.n_obs_steps, lay.n_history})
+        if (
+            px.ndim != 5
+            or px.shape[2:] != (s, s, c)
+            or px.shape[1] not in ts
+            or px.shape[0] == 0
+            or px.dtype != jnp.uint8
+        ):
+            raise ValueError(
+                f"obs['pixels'] (device array): expected shape (B, T, {s}, {s}, {c}) uint8 with T in {ts}; "
+                f"got shape {_fmt_shape(px.shape)} ({px.dtype})"
+            )
+        extras = {name: np.asarray(obs[name]) for name, _ in lay.extras if name in obs}
+        inputs = {"history_frames": jax.device_put(px, self.device), **lay.prepare_extras(extras, True, px.shape[0])}
+        return inputs, True
 
     def infer_batch(self, obs: Mapping[str, Any], seed: int | None = None) -> dict[str, np.ndarray]:
         """Batched request -> ``{"actions": (B, n_actions, act_dim)}`` (the interface of
@@ -320,7 +391,12 @@ class Policy:
         """This policy as a runner policy ``(params, obs_history, key) -> actions`` (the runner's
         ``params`` are ignored: this policy's own are used), like ``evaluation.policies.uva_policy``."""
         keys = ("pixels",) + tuple(name for name, _ in self.layout.extras if name == "agent_pos")
-        return lambda _params, obs_history, key: self.infer({k: obs_history[k] for k in keys}, key=key)["actions"]
+
+        def run(_params, obs_history, key):
+            return self.infer({k: obs_history[k] for k in keys}, key=key)["actions"]
+
+        run.accepts_device_arrays = True  # type: ignore[attr-defined]  (the runner may keep its history on device)
+        return run
 
     @property
     def metadata(self) -> dict[str, Any]:
@@ -358,6 +434,12 @@ def policy_metadata(
     }
 
 
+@functools.partial(jax.jit, static_argnums=2)
+def _continues(prev: jax.Array, hist: jax.Array, n_new: int) -> jax.Array:
+    """Whether ``hist`` is ``prev`` moved on by ``n_new`` steps (its older part = prev's newer part)."""
+    return jnp.array_equal(prev[:, n_new:], hist[:, : hist.shape[1] - n_new])
+
+
 class StreamingPolicy:
     """Stateful wrapper of a :class:`Policy` for a control loop.
 
@@ -386,26 +468,45 @@ class StreamingPolicy:
 
         treedef = policy._treedef
 
+        def wrap(key):
+            return key if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else jax.random.wrap_key_data(key)
+
         def sample(leaves, moments, extras, key):
             obs = {"history_moments": jnp.stack(moments, axis=1), **extras}
-            return policy.program(jax.tree.unflatten(treedef, leaves), obs, key)
+            return policy.program(jax.tree.unflatten(treedef, leaves), obs, wrap(key)), ()
 
         def encode_sample(leaves, frames, cached, extras, key, order):
             # one program per call: encode the new frames and sample (one dispatch, no host round
-            # trip between them); ``order`` places new (True, j) and cached (False, j) moments
+            # trip between them); ``order`` places new (True, j) and cached (False, j) moments. The
+            # new moments come back one array per frame, so the host slices nothing.
             params = jax.tree.unflatten(treedef, leaves)
             new = model.encode_frames(params, frames)
             moments = tuple(new[:, j] if is_new else cached[j] for is_new, j in order)
             obs = {"history_moments": jnp.stack(moments, axis=1), **extras}
-            return policy.program(params, obs, key), new
+            return policy.program(params, obs, wrap(key)), tuple(new[:, j] for j in range(frames.shape[1]))
 
-        self._sample = jax.jit(sample)
-        self._encode_sample = jax.jit(encode_sample, static_argnums=5)
+        self._sample_fn = sample
+        self._encode_sample_fn = encode_sample
+        self._programs: dict[Any, Any] = {}  # AOT-compiled, by (order, input shapes and dtypes)
         self.reset()
+
+    def _program(self, order: tuple | None, args: tuple) -> Any:
+        """The compiled encode+sample (``order`` given) or sample program for these arguments."""
+        leaves, tree = jax.tree.flatten(args[1:])
+        sig = (order, tree, tuple((np.shape(a), str(a.dtype)) for a in leaves))
+        fn = self._programs.get(sig)
+        if fn is None:
+            if order is None:
+                fn = jax.jit(self._sample_fn).lower(*args).compile()
+            else:
+                fn = jax.jit(self._encode_sample_fn, static_argnums=5).lower(*args, order).compile()
+            self._programs[sig] = fn
+        return fn
 
     def reset(self) -> None:
         """Forget all frames (call at env reset, before pushing the first observation)."""
         self.t = 0  # frames pushed
+        self._dev_hist: jax.Array | None = None  # the runner's device history of the last call
         self._frames: dict[int, np.ndarray] = {}  # env-step index -> (B, H, W, C) uint8
         self._moments: dict[int, jax.Array] = {}  # env-step index -> (B, h, w, 2z) on device
         self._batch: int | None = None
@@ -414,6 +515,11 @@ class StreamingPolicy:
 
     def push(self, frame: Any) -> None:
         """Append the newest observation frame: uint8 (B, H, W, 3), or (H, W, 3) for one env."""
+        if self._dev_hist is not None:
+            raise RuntimeError(
+                "StreamingPolicy.push: the last call ran on the runner's device history, which keeps no host "
+                "frames; call reset() and push the whole history"
+            )
         lay = self.policy.layout
         s, c = lay.image_size, lay.channels
         x = np.asarray(frame)
@@ -445,6 +551,8 @@ class StreamingPolicy:
         """The equivalent stateless ``pixels`` (B, n_obs_steps, H, W, 3) (unbatched if pushes were)."""
         if not self.t:
             raise RuntimeError("StreamingPolicy: push at least one frame first")
+        if getattr(self, "_dev_hist", None) is not None and not self._frames:
+            return np.asarray(self._dev_hist)
         h = np.stack([self._frames[i] for i in self._window()], axis=1)
         return h if self._batched else h[0]
 
@@ -453,22 +561,28 @@ class StreamingPolicy:
         them (same shapes as in ``Policy.infer``). Returns ``{"actions", "timing"}``."""
         if not self.t:
             raise RuntimeError("StreamingPolicy: push at least one frame before infer()")
+        return self._infer(lambda new: np.stack([self._frames[i] for i in new], axis=1), extras, key)
+
+    def _infer(self, frames_of: Callable[[list[int]], Any], extras: Mapping[str, Any] | None, key: Any) -> dict:
+        """``infer`` given ``frames_of(env-step indices) -> (B, k, H, W, C)`` uint8 frames."""
         t0 = time.perf_counter()
         pol, lay = self.policy, self.policy.layout
         window = self._window()
         needed = [window[i] for i in lay.history_indices]
         inputs = lay.prepare_extras(extras or {}, self._batched, self._batch)
         new = sorted(set(needed) - set(self._moments))
-        key = pol._key(key)
+        key = pol._key_input(key)
         if new:
             old = sorted(set(needed) - set(new))
             order = tuple((True, new.index(i)) if i in new else (False, old.index(i)) for i in needed)
-            frames = np.stack([self._frames[i] for i in new], axis=1)
-            out, m = self._encode_sample(pol._leaves, frames, tuple(self._moments[i] for i in old), inputs, key, order)
+            frames = frames_of(new)
+            args = (pol._leaves, frames, tuple(self._moments[i] for i in old), inputs, key)
+            out, m = self._program(order, args)(*args)
             for j, i in enumerate(new):
-                self._moments[i] = m[:, j]
+                self._moments[i] = m[j]
         else:
-            out = self._sample(pol._leaves, tuple(self._moments[i] for i in needed), inputs, key)
+            args = (pol._leaves, tuple(self._moments[i] for i in needed), inputs, key)
+            out, _ = self._program(None, args)(*args)
         t1 = time.perf_counter()
         actions = np.asarray(out["actions"])
         t2 = time.perf_counter()
@@ -495,6 +609,10 @@ class StreamingPolicy:
         n_new = self.policy.n_action_steps
 
         def run(_params, obs_history, key):
+            if isinstance(obs_history["pixels"], jax.Array):
+                return self._run_device(obs_history, key)
+            if self._dev_hist is not None:  # the last call was on a device history: no host frames kept
+                self.reset()
             hist = np.asarray(obs_history["pixels"])
             n_obs = self.policy.layout.n_obs_steps
             if hist.ndim != 5 or hist.shape[1] != n_obs:
@@ -521,4 +639,35 @@ class StreamingPolicy:
                 extras["agent_pos"] = np.asarray(obs_history["agent_pos"])
             return self.infer(extras, key=key)["actions"]
 
+        run.accepts_device_arrays = True  # type: ignore[attr-defined]  (see _run_device)
         return run
+
+    def _run_device(self, obs_history: Mapping[str, Any], key: Any) -> np.ndarray:
+        """``runner_policy`` for a history that lives on a device (the MJX runner's): nothing goes
+        to the host but the actions. The continuation check (the history's older part equals the
+        last call's newer part) runs on the device; the new model frames are picked from the
+        history there. Same actions as the host path for the same history and key."""
+        hist = obs_history["pixels"]
+        lay, n_new = self.policy.layout, self.policy.n_action_steps
+        n_obs = lay.n_obs_steps
+        if hist.ndim != 5 or hist.shape[1] != n_obs:
+            raise ValueError(
+                f"obs_history['pixels']: expected (B, {n_obs}, H, W, C) (n_obs_steps = {n_obs}); "
+                f"got {_fmt_shape(hist.shape)}"
+            )
+        prev = getattr(self, "_dev_hist", None)
+        ok = prev is not None and 0 < n_new < n_obs and prev.shape == hist.shape and bool(_continues(prev, hist, n_new))
+        if ok:
+            self.t += n_new
+        else:
+            self.reset()
+            self.t = n_obs
+            self._batch, self._batched = hist.shape[0], True
+        self._dev_hist = hist
+        self._frames = {}  # this path keeps no host frames (history() reads the device history)
+        base = self.t - n_obs  # env-step index of hist[:, 0]
+        extras = {}
+        if any(name == "agent_pos" for name, _ in lay.extras):
+            extras["agent_pos"] = np.asarray(obs_history["agent_pos"])
+        pick = lambda new: hist[:, np.asarray([i - base for i in new])]  # noqa: E731  (one gather, on the device)
+        return self._infer(pick, extras, key)["actions"]
