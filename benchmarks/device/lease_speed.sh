@@ -120,6 +120,12 @@ stage() {
     eval50_hist) run eval50_hist 330 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
       --steps 100 --policies streaming,stateless --history device,host --warm 2 --compilation-cache "$CACHE" \
       --json "$D/eval_speed_hist.json" ;;
+    latency_b1_unroll) run latency_b1_unroll 150 python benchmarks/policy_latency.py --configs paper --dtypes bf16 \
+      --batches 1 --steps 16 --no-video --no-streaming --variant model.action_head.sample_unroll=0 \
+      --json "$D/policy_latency_b1_unroll.json" ;;
+    latency_b1_nocb) run latency_b1_nocb 150 env XLA_FLAGS="--xla_gpu_enable_command_buffer=" python \
+      benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 1 --steps 16,100 --no-video \
+      --profile /tmp/prof_pol_nocb --json "$D/policy_latency_b1_nocb.json" ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;
