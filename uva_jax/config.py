@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from typing import Any
 
 AGG_ACTIVATIONS = ("relu", "gelu", "silu", "leaky_relu")  # ModelConfig.action_agg_act
+AGG_INITS = ("torch", "he")  # action aggregation init (models.action_head.ActionAggregator)
 
 TASK_MODES = (
     "policy",
@@ -250,8 +251,8 @@ class UVAConfig:
             err("n_history", f"{self.n_history} history frames cannot be aligned to {self.n_future} future frames")
         if self.action_agg_act not in AGG_ACTIVATIONS:
             err("action_agg_act", f"{self.action_agg_act!r} is not one of {', '.join(AGG_ACTIVATIONS)}")
-        if self.action_agg_init not in ("torch", "he"):
-            err("action_agg_init", f"{self.action_agg_init!r} is not one of torch, he")
+        if self.action_agg_init not in AGG_INITS:
+            err("action_agg_init", f"{self.action_agg_init!r} is not one of {', '.join(AGG_INITS)}")
         if self.grid % self.action_agg_pool:
             err("action_agg_pool", f"token grid {self.grid} not divisible by pool {self.action_agg_pool}")
         if self.trunk.width % self.trunk.num_heads:

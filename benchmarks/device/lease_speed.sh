@@ -126,6 +126,12 @@ stage() {
     latency_b1_nocb) run latency_b1_nocb 150 env XLA_FLAGS="--xla_gpu_enable_command_buffer=" python \
       benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 1 --steps 16,100 --no-video \
       --profile /tmp/prof_pol_nocb --json "$D/policy_latency_b1_nocb.json" ;;
+    # the B = 50 policy's parts with XLA's Triton GEMMs for every dot (epilogue fusion of the trunk's GELU?), beside
+    # the default in the same run
+    b50_triton) B50="python benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 50 --steps 100 \
+      --no-video --no-streaming --breakdown --breakdown-batch 50 --compilation-cache $CACHE"
+      run b50_default 200 $B50 --json "$D/policy_b50_default.json"
+      run b50_triton 200 env XLA_FLAGS="--xla_gpu_triton_gemm_any=true" $B50 --json "$D/policy_b50_triton.json" ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from uva_jax.config import AGG_INITS
 from uva_jax.models.layers import torch_default_bias_init, torch_default_kernel_init, torch_linear
 
 Array = jax.Array
@@ -27,7 +28,7 @@ ACTIVATIONS = {
 }
 
 
-INITS = ("torch", "he")
+INITS = AGG_INITS  # the config checks the same names
 
 
 def _he(gain: float):
