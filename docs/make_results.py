@@ -592,7 +592,7 @@ def speed_figures(folder: Path) -> dict[str, dict[str, Any]]:
                 off_lat[int(r["act_steps"])] = float(r["ms"]["median"])
     for steps, ms in sorted(off_lat.items()):
         ours = [
-            r
+            {**r, "xla_flags": (_load(f) or {}).get("xla_flags", "")}
             for f in sorted(folder.glob("policy_latency*.json"))
             for r in _rows(f)
             if r.get("config") == "paper" and r.get("what") == "policy" and r.get("batch") == 1
@@ -600,10 +600,11 @@ def speed_figures(folder: Path) -> dict[str, dict[str, Any]]:
         ]  # fmt: skip
         if ours:
             best = min(ours, key=lambda r: r["median_ms"])
+            flags = f", XLA_FLAGS={best['xla_flags']}" if best["xla_flags"] else ""
             out[f"policy_speedup_{steps}"] = {
                 "value": round(ms / best["median_ms"], 2),
                 "detail": f"official predict_action {ms:.1f} ms / ours {best['median_ms']:.2f} ms "
-                f"({best['dtype']}), B=1",
+                f"({best['dtype']}{flags}), B=1",
             }
     evals = []
     for f in sorted(folder.glob("eval_speed*.json")):
@@ -617,7 +618,8 @@ def speed_figures(folder: Path) -> dict[str, dict[str, Any]]:
         best = min(evals, key=lambda r: r["warm_s"])
         out["eval50_warm_s"] = {
             "value": round(float(best["warm_s"]), 2),
-            "detail": f"{best['policy']} policy ({best['dtype']}, {best['steps']} action steps): policy "
+            "detail": f"{best['policy']} policy ({best['dtype']}, {best['steps']} action steps"
+            f"{', history on the ' + best['history'] if 'history' in best else ''}): policy "
             f"{best['policy_s']:.2f} s + env {best['env_s']:.2f} s ({best['env']}), compile + first run "
             f"{best['cold_s']:.1f} s",
         }
