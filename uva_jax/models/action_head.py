@@ -16,13 +16,13 @@ import jax.numpy as jnp
 from flax import nnx
 
 from uva_jax.config import AGG_INITS
-from uva_jax.models.layers import torch_default_bias_init, torch_default_kernel_init, torch_linear
+from uva_jax.models.layers import gelu_exact, torch_default_bias_init, torch_default_kernel_init, torch_linear
 
 Array = jax.Array
 
 ACTIVATIONS = {
     "relu": jax.nn.relu,
-    "gelu": lambda x: jax.nn.gelu(x, approximate=False),
+    "gelu": gelu_exact,
     "silu": jax.nn.silu,
     "leaky_relu": lambda x: jax.nn.leaky_relu(x, 0.01),
 }

@@ -71,8 +71,40 @@ def split_or_none(key: Array | None, n: int) -> list[Array | None]:
     return list(jax.random.split(key, n))
 
 
+_SQRT_HALF = 0.7071067811865476
+_INV_SQRT_2PI = 0.3989422804014327
+
+
+def _gelu_f32(x: Array) -> Array:
+    xf = x.astype(jnp.float32)
+    return (0.5 * xf * (1.0 + jax.lax.erf(xf * _SQRT_HALF))).astype(x.dtype)
+
+
+@jax.custom_vjp
 def gelu_exact(x: Array) -> Array:
-    return jax.nn.gelu(x, approximate=False)
+    """PyTorch's ``nn.GELU()``: ``x/2 (1 + erf(x / sqrt 2))``, evaluated in float32 (PyTorch's opmath
+    for half types) and returned in ``x``'s dtype.
+
+    The same function as ``jax.nn.gelu(x, approximate=False)`` (within float32 rounding), which is
+    ``x/2 erfc(-x / sqrt 2)`` with sqrt(1/2) rounded to ``x``'s dtype (0.707 in bf16). XLA evaluates
+    erfc with both of its branches, an exp and two divides per element, and erf as one rational
+    polynomial: the MLP's GELU was a 130-instruction fusion per trunk layer (0.52 ms at B = 50 on an
+    H100, docs/RESULTS.md run 5). The backward recomputes from ``x``, so only ``x`` is kept."""
+    return _gelu_f32(x)
+
+
+def _gelu_fwd(x: Array) -> tuple[Array, Array]:
+    return _gelu_f32(x), x
+
+
+def _gelu_bwd(x: Array, g: Array) -> tuple[Array]:
+    xf = x.astype(jnp.float32)
+    cdf = 0.5 * (1.0 + jax.lax.erf(xf * _SQRT_HALF))
+    pdf = jnp.exp(-0.5 * xf * xf) * _INV_SQRT_2PI
+    return ((g.astype(jnp.float32) * (cdf + xf * pdf)).astype(x.dtype),)
+
+
+gelu_exact.defvjp(_gelu_fwd, _gelu_bwd)
 
 
 def attention_kernel(mode: str, dtype: Any, dropping: bool) -> str:
