@@ -142,6 +142,13 @@ def test_precomputed_modulations_give_the_same_samples(setup):
     c = jax.random.normal(jax.random.key(1), (6, cfg.trunk.width))
     np.testing.assert_allclose(net.apply_modulated(x, net.modulations(t, c)), net(x, t, c), rtol=1e-5, atol=1e-6)
     assert net.modulations(t, c).shape == (6, net.modulation_width)
+    # the loop without precomputed modulations (variant(0) above): per step only the time embedding
+    # changes; cond_embed(c) and the concatenated adaLN kernels are computed once
+    te, cz, kernel, bias = net.loop_parts(t, c)
+    assert te.shape == (6, cz.shape[-1]) and kernel.shape[-1] == net.modulation_width
+    for j in range(6):
+        want = net.modulations(jnp.full((6,), t[j]), c)
+        np.testing.assert_allclose(net.modulations_at(te[j], cz, kernel, bias), want, rtol=1e-5, atol=1e-6)
 
 
 def test_precompute_choice_under_a_symbolic_batch():

@@ -84,8 +84,11 @@ class SimpleMLPAdaLN(nnx.Module):
         self.final_layer = FinalLayer(width, 2 * in_channels, rngs=rngs)
 
     def __call__(self, x: Array, t: Array, c: Array) -> Array:
-        x = self.input_proj(x.astype(c.dtype))
-        y = self.time_embed(t).astype(c.dtype) + self.cond_embed(c)
+        return self.apply_y(x, self.time_embed(t).astype(c.dtype) + self.cond_embed(c))
+
+    def apply_y(self, x: Array, y: Array) -> Array:
+        """The network given its conditioning ``y = time_embed(t) + cond_embed(c)``."""
+        x = self.input_proj(x.astype(y.dtype))
         for block in self.res_blocks:
             x = block(x, y)
         return self.final_layer(x, y)
@@ -104,6 +107,28 @@ class SimpleMLPAdaLN(nnx.Module):
         sy = jax.nn.silu(y)
         mods = [b.adaLN_modulation(sy) for b in self.res_blocks] + [self.final_layer.adaLN_modulation(sy)]
         return jnp.concatenate(mods, axis=-1)
+
+    def loop_parts(self, t: Array, c: Array) -> tuple[Array, Array, Array, Array]:
+        """For a sampling loop whose modulations do not fit before it: the parts of ``modulations``
+        that do not change from step to step, computed once. ``t`` (n,) the loop's timesteps, ``c``
+        (rows, Dz). Returns (time embedding per step (n, w) in ``c``'s dtype, ``cond_embed(c)``
+        (rows, w), every adaLN kernel concatenated (w, modulation_width) and their biases). Inside
+        the loop, ``modulations_at`` gives ``modulations(t[j], c)``: per step only the one adaLN
+        matmul is left (XLA:GPU merged the per-block adaLN matmuls itself, but concatenated their
+        kernels again in every step: 42 MB of copies per step for the paper head, 3 ms of a 32 ms
+        100-step loop at B = 50 on an H100), or ``apply_y(x, te[j] + cz)``."""
+        te = self.time_embed(t).astype(c.dtype)
+        layers = [b.adaLN_modulation for b in self.res_blocks] + [self.final_layer.adaLN_modulation]
+        kernel = jnp.concatenate([lin.kernel[...] for lin in layers], axis=-1)
+        bias = jnp.concatenate([lin.bias[...] for lin in layers], axis=-1)
+        return te, self.cond_embed(c), kernel, bias
+
+    @staticmethod
+    def modulations_at(te: Array, cz: Array, kernel: Array, bias: Array) -> Array:
+        """``modulations(t, c)`` from ``loop_parts``: ``te`` one step's time embedding (w,), ``cz``
+        = ``cond_embed(c)`` (rows, w)."""
+        sy = jax.nn.silu(te + cz)
+        return jnp.dot(sy, kernel.astype(sy.dtype)) + bias.astype(sy.dtype)
 
     def apply_modulated(self, x: Array, mods: Array) -> Array:
         """``__call__`` given ``modulations(t, c)``: ``apply_modulated(x, modulations(t, c)) == net(x, t, c)``."""

@@ -488,6 +488,16 @@ class UVA:
 
         def loop(pre: Array | None) -> Array:
             f = fn if pre is None else (lambda x, t, m: net.apply_modulated(x, m))  # noqa: E731
+            if pre is None and z_uncond is None:
+                # per step only what depends on x: the step's time embedding comes in as a step
+                # input; cond_embed(z) and the concatenated adaLN kernels are computed once here.
+                # XLA:CPU does not merge the blocks' adaLN dots, and one wide dot is slower there
+                # (2-core CPU, 800 rows: 1.24 s vs 1.03 s for 10 steps): it keeps them per block.
+                pre, cz, kernel, bias = net.loop_parts(jnp.asarray(gd.loop_timesteps(d)), z)
+                if jax.default_backend() == "cpu":
+                    f = lambda x, t, te: net.apply_y(x, te + cz)  # noqa: E731
+                else:
+                    f = lambda x, t, te: net.apply_modulated(x, net.modulations_at(te, cz, kernel, bias))  # noqa: E731
             return gd.p_sample_loop(
                 d,
                 f,
