@@ -93,7 +93,9 @@ def time_policy(pol: Policy, obs: dict, reps: int, warmup: int) -> dict:
     return {**stats(ts), "compile_s": first.get("compile_ms", 0.0) / 1e3}
 
 
-def time_streaming(pol: Policy, b: int, n_action_steps: int, reps: int, warmup: int) -> dict:
+def time_streaming(
+    pol: Policy, b: int, n_action_steps: int, reps: int, warmup: int, profile_dir: str | None = None
+) -> dict:
     lay = pol.layout
     rng = np.random.default_rng(0)
     pool = rng.integers(0, 256, (32, b, lay.image_size, lay.image_size, 3), dtype=np.uint8)
@@ -117,7 +119,23 @@ def time_streaming(pol: Policy, b: int, n_action_steps: int, reps: int, warmup: 
         for _ in range(n_action_steps):
             sp.push(pool[t % len(pool)])
             t += 1
-    return {**stats(ts), "compile_s": compile_s, "encoded_frames": statistics.mode(encoded) if encoded else 0}
+    out = {**stats(ts), "compile_s": compile_s, "encoded_frames": statistics.mode(encoded) if encoded else 0}
+    if profile_dir:  # the same steady-state calls, traced (the pushes between them included)
+        state = {"t": t, "c": warmup + reps + 1}
+
+        def call() -> None:
+            sp.infer(key=state["c"])
+            state["c"] += 1
+            for _ in range(n_action_steps):
+                sp.push(pool[state["t"] % len(pool)])
+                state["t"] += 1
+
+        summary = kernel_profile.profile_calls(call, 3, profile_dir)
+        if summary:
+            out["profile"] = summary
+            print("  profile (streaming, per call):", file=sys.stderr)
+            print(kernel_profile.format_summary(summary), file=sys.stderr)
+    return out
 
 
 def time_video(model: UVA, params, obs: dict, iters: int, reps: int, warmup: int) -> dict:
@@ -417,7 +435,10 @@ def main(argv=None) -> int:
                     rows.append(policy_row)
                     print(f"  {rows[-1]}", file=sys.stderr)
                     if not args.no_streaming:
-                        r = time_streaming(pol, b, n_action_steps, args.reps, args.warmup)
+                        prof = None
+                        if args.profile and not profiled and b == args.profile_batch:
+                            prof = args.profile.rstrip("/") + "_streaming"
+                        r = time_streaming(pol, b, n_action_steps, args.reps, args.warmup, prof)
                         if floor is not None:  # the same floor (the VAE at full history: an upper floor)
                             r = {**r, "floor_ms": floor, "floor_card": floor_card}
                         rows.append({**common, "what": "streaming", "batch": b, "steps": steps, **r})
