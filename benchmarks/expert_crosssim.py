@@ -30,9 +30,9 @@ for _p in (str(ROOT), str(ROOT / "benchmarks")):
         sys.path.insert(0, _p)
 
 import expert_success  # noqa: E402  (benchmarks/expert_success.py)
+import physics_flags  # noqa: E402  (benchmarks/physics_flags.py)
 
 from uva_jax.envs import pusht_geometry as geo  # noqa: E402
-from uva_jax.envs import pusht_physics as phys  # noqa: E402
 from uva_jax.envs import samplers  # noqa: E402
 from uva_jax.envs.experts import ExpertParams, pusht_expert_act  # noqa: E402
 from uva_jax.evaluation.expert_rollouts import expert_rollouts  # noqa: E402
@@ -69,15 +69,10 @@ def main(argv=None) -> int:
     p.add_argument("--dp-seeds", default="100000:100100", help="START:STOP of DP legacy seeds ('' for none)")
     p.add_argument("--gym-seeds", default="", help="START:STOP of gym-pusht seeds (its own sampler; '' for none)")
     p.add_argument("--dynamics", default="quasistatic,pymunk")
-    p.add_argument("--solver", action="append", default=[], help="DYN=I,L[,P]: MJX Newton limits (repeatable)")
-    p.add_argument("--walls", action="append", default=[], help="DYN=segment|plane: wall geometry (repeatable)")
+    physics_flags.add(p)
     p.add_argument("--json", default=None, help="per-seed results and the tables as JSON")
     a = p.parse_args(argv)
-    for spec in a.solver:
-        dyn, lim = phys.parse_override(spec, "solver")
-        phys.set_solver(dyn, *phys.parse_solver(lim))
-    for spec in a.walls:
-        phys.set_walls(*phys.parse_override(spec, "walls"))
+    physics_flags.apply(a)
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     import gym_pusht  # noqa: F401
     import gymnasium as gym
@@ -85,10 +80,7 @@ def main(argv=None) -> int:
     act = jax.jit(functools.partial(pusht_expert_act, params=ExpertParams()))
     env = gym.make("gym_pusht/PushT-v0", obs_type="state")
     dyns = [d for d in a.dynamics.split(",") if d]
-    out: dict = {"solver": {d: list(phys.SOLVER[d]) for d in dyns}, "walls": {d: phys.WALLS[d] for d in dyns}}
-    out |= {"dynamics": {}, "samplers": {}}
-    print("MJX solver (iterations, ls_iterations, passes): " + ", ".join(f"{d} {phys.SOLVER[d]}" for d in dyns))
-    print("walls: " + ", ".join(f"{d} {phys.WALLS[d]}" for d in dyns))
+    out: dict = {**physics_flags.describe(dyns), "dynamics": {}, "samplers": {}}
     for sampler, seeds in (("dp_legacy", _seeds(a.dp_seeds)), ("gym_pusht", _seeds(a.gym_seeds))):
         if not seeds:
             continue

@@ -20,11 +20,13 @@ from pathlib import Path
 import jax
 
 ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for _p in (str(ROOT), str(ROOT / "benchmarks")):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
+
+import physics_flags  # noqa: E402  (benchmarks/physics_flags.py)
 
 from data_pipelines import pymunk_transitions as pt  # noqa: E402
-from uva_jax.envs import pusht_physics as phys  # noqa: E402
 from uva_jax.evaluation.onestep import onestep_errors, open_loop_errors  # noqa: E402
 
 
@@ -102,8 +104,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dynamics", default="quasistatic,pymunk", help="comma list (uva_jax.envs.pusht_physics.DYNAMICS)")
-    p.add_argument("--solver", action="append", default=[], help="DYN=I,L[,P]: MJX Newton limits (repeatable)")
-    p.add_argument("--walls", action="append", default=[], help="DYN=segment|plane: wall geometry (repeatable)")
+    physics_flags.add(p)
     p.add_argument(
         "--pymunk-iterations",
         default="",
@@ -112,11 +113,7 @@ def main(argv=None) -> int:
     )
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
-    for spec in a.solver:
-        dyn, lim = phys.parse_override(spec, "solver")
-        phys.set_solver(dyn, *phys.parse_solver(lim))
-    for spec in a.walls:
-        phys.set_walls(*phys.parse_override(spec, "walls"))
+    physics_flags.apply(a)
     if a.data:
         d = pt.load(a.data)
         src = a.data
@@ -126,10 +123,7 @@ def main(argv=None) -> int:
         src = f"generated: {a.per_family} episodes x {a.steps} steps per family, seed {a.seed}"
     dev = jax.devices()[0]
     print(f"device: {dev.platform} | jax {jax.__version__} | {src} | {len(d['t'])} transitions")
-    solver = {k: list(v) for k, v in phys.SOLVER.items()}
-    out = {"source": src, "device": dev.platform, "solver": solver, "walls": dict(phys.WALLS), "dynamics": {}}
-    print("MJX solver (iterations, ls_iterations, passes): " + ", ".join(f"{k} {v}" for k, v in phys.SOLVER.items()))
-    print("walls: " + ", ".join(f"{k} {v}" for k, v in phys.WALLS.items()))
+    out = {"source": src, "device": dev.platform, **physics_flags.describe(), "dynamics": {}}
     for dyn in [x for x in a.dynamics.split(",") if x]:
         res = onestep_errors(d, dynamics=dyn)
         report(dyn, res)
