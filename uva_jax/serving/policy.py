@@ -649,11 +649,11 @@ class StreamingPolicy:
         history there. Same actions as the host path for the same history and key."""
         hist = obs_history["pixels"]
         lay, n_new = self.policy.layout, self.policy.n_action_steps
-        n_obs = lay.n_obs_steps
-        if hist.ndim != 5 or hist.shape[1] != n_obs:
+        n_obs, s, c = lay.n_obs_steps, lay.image_size, lay.channels
+        if hist.ndim != 5 or hist.shape[1] != n_obs or hist.shape[2:] != (s, s, c) or hist.dtype != jnp.uint8:
             raise ValueError(
-                f"obs_history['pixels']: expected (B, {n_obs}, H, W, C) (n_obs_steps = {n_obs}); "
-                f"got {_fmt_shape(hist.shape)}"
+                f"obs_history['pixels']: expected (B, {n_obs}, {s}, {s}, {c}) uint8 (n_obs_steps = {n_obs}); "
+                f"got {_fmt_shape(hist.shape)} {hist.dtype}"
             )
         prev = getattr(self, "_dev_hist", None)
         ok = prev is not None and 0 < n_new < n_obs and prev.shape == hist.shape and bool(_continues(prev, hist, n_new))
