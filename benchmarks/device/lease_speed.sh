@@ -6,6 +6,8 @@
 #   first call:  setsid nohup bash benchmarks/device/lease_speed.sh >/tmp/l24.log 2>&1 < /dev/null &
 #   next calls:  bash benchmarks/device/lease_speed.sh --wait 540    # waits, then returns /tmp/l24 as $OUT/l24.tgz
 #   STAGES="env50 latency_b1_cb ..." picks the stages (default: the first lease's list below)
+#   after session 23 (GELU as erf, the action loop's hoisted parts; unmeasured on a GPU), the next lease:
+#   STAGES="official_latency_b1 latency_b1 eval50_hist b50_triton official_train ours_train"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
