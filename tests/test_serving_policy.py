@@ -215,7 +215,7 @@ def test_runner_policies_on_a_device_history_equal_the_host_path(setup):
     assert sp.last_encoded == 2
     close(run(None, {"pixels": other}, key), ref(None, {"pixels": other}, key))  # host history: starts over
     assert sp.last_encoded == 2
-    with pytest.raises(ValueError, match=r"device array.*\(3, 4, 32, 32, 1\)"):
+    with pytest.raises(ValueError, match=r"obs\['pixels'\]: expected shape.*\(3, 4, 32, 32, 1\)"):
         pol.infer({"pixels": jax.numpy.zeros((3, 4, 32, 32, 1), jax.numpy.uint8)})
     with pytest.raises(ValueError, match=r"\(B, 4, 32, 32, 3\) uint8.*float32"):
         run(None, {"pixels": jax.numpy.zeros((3, 4, 32, 32, 3), jax.numpy.float32)}, key)

@@ -105,8 +105,11 @@ class SimpleMLPAdaLN(nnx.Module):
         """(t (...,), c (..., Dz)) broadcastable -> every adaLN output, concatenated (..., modulation_width)."""
         y = self.time_embed(t).astype(c.dtype) + self.cond_embed(c)
         sy = jax.nn.silu(y)
-        mods = [b.adaLN_modulation(sy) for b in self.res_blocks] + [self.final_layer.adaLN_modulation(sy)]
-        return jnp.concatenate(mods, axis=-1)
+        return jnp.concatenate([lin(sy) for lin in self._adaln_layers()], axis=-1)
+
+    def _adaln_layers(self) -> list[nnx.Linear]:
+        """Every adaLN modulation layer, in the order of ``modulations``' output."""
+        return [b.adaLN_modulation for b in self.res_blocks] + [self.final_layer.adaLN_modulation]
 
     def loop_parts(self, t: Array, c: Array) -> tuple[Array, Array, Array, Array]:
         """For a sampling loop whose modulations do not fit before it: the parts of ``modulations``
@@ -118,7 +121,7 @@ class SimpleMLPAdaLN(nnx.Module):
         kernels again in every step: 42 MB of copies per step for the paper head, 3 ms of a 32 ms
         100-step loop at B = 50 on an H100), or ``apply_y(x, te[j] + cz)``."""
         te = self.time_embed(t).astype(c.dtype)
-        layers = [b.adaLN_modulation for b in self.res_blocks] + [self.final_layer.adaLN_modulation]
+        layers = self._adaln_layers()
         kernel = jnp.concatenate([lin.kernel[...] for lin in layers], axis=-1)
         bias = jnp.concatenate([lin.bias[...] for lin in layers], axis=-1)
         return te, self.cond_embed(c), kernel, bias

@@ -487,8 +487,11 @@ class UVA:
         rows = z.shape[0]
 
         def loop(pre: Array | None) -> Array:
-            f = fn if pre is None else (lambda x, t, m: net.apply_modulated(x, m))  # noqa: E731
-            if pre is None and z_uncond is None:
+            if pre is not None:  # every step's modulations, computed before the loop
+                f = lambda x, t, m: net.apply_modulated(x, m)  # noqa: E731
+            elif z_uncond is not None:  # CFG: the two branches per step
+                f = fn
+            else:
                 # per step only what depends on x: the step's time embedding comes in as a step
                 # input; cond_embed(z) and the concatenated adaLN kernels are computed once here.
                 # XLA:CPU does not merge the blocks' adaLN dots, and one wide dot is slower there

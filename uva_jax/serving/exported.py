@@ -96,6 +96,20 @@ class ObsLayout:
             extras=extras,
         )
 
+    def check_pixels(self, shape: tuple[int, ...], dtype: Any) -> bool:
+        """Check the shape / dtype of ``obs["pixels"]`` (a host or a device array); returns whether
+        it is batched. Raises ValueError naming the expected and the received shape / dtype."""
+        s, c = self.image_size, self.channels
+        ts = sorted({self.n_obs_steps, self.n_history})
+        t_txt = " or ".join(str(t) for t in ts)
+        expect = f"(B, T, {s}, {s}, {c}) or (T, {s}, {s}, {c}) uint8 with T = {t_txt}"
+        shape = tuple(shape)
+        if len(shape) not in (4, 5) or shape[-3:] != (s, s, c) or shape[-4] not in ts or shape[0] == 0:
+            raise ValueError(f"obs['pixels']: expected shape {expect}; got shape {_fmt_shape(shape)} ({dtype})")
+        if np.dtype(dtype) != np.uint8:
+            raise ValueError(f"obs['pixels']: expected dtype uint8 {expect}; got {dtype} {_fmt_shape(shape)}")
+        return len(shape) == 5
+
     def prepare(self, obs: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], bool]:
         """Check a request and build the program's inputs.
 
@@ -107,15 +121,7 @@ class ObsLayout:
         if "pixels" not in obs:
             raise ValueError(f"obs is missing 'pixels' (keys: {sorted(obs)})")
         px = np.asarray(obs["pixels"])
-        s, c = self.image_size, self.channels
-        ts = sorted({self.n_obs_steps, self.n_history})
-        t_txt = " or ".join(str(t) for t in ts)
-        expect = f"(B, T, {s}, {s}, {c}) or (T, {s}, {s}, {c}) uint8 with T = {t_txt}"
-        if px.ndim not in (4, 5) or px.shape[-3:] != (s, s, c) or px.shape[-4] not in ts or px.shape[0] == 0:
-            raise ValueError(f"obs['pixels']: expected shape {expect}; got shape {_fmt_shape(px.shape)} ({px.dtype})")
-        if px.dtype != np.uint8:
-            raise ValueError(f"obs['pixels']: expected dtype uint8 {expect}; got {px.dtype} {_fmt_shape(px.shape)}")
-        batched = px.ndim == 5
+        batched = self.check_pixels(px.shape, px.dtype)
         if not batched:
             px = px[None]
         if px.shape[1] == self.n_obs_steps and px.shape[1] != self.n_history:

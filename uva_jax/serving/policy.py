@@ -355,25 +355,13 @@ class Policy:
         return {"actions": actions if batched else actions[0], "timing": timing}
 
     def _device_inputs(self, obs: Mapping[str, Any]) -> tuple[dict[str, Any], bool]:
-        """``layout.prepare`` for a batch of frames already on a device (the MJX runner's history):
-        the same checks, no copy to the host; the program picks the model's frames itself."""
-        lay = self.layout
-        px, s, c = obs["pixels"], lay.image_size, lay.channels
-        ts = sorted({lay.n_obs_steps, lay.n_history})
-        if (
-            px.ndim != 5
-            or px.shape[2:] != (s, s, c)
-            or px.shape[1] not in ts
-            or px.shape[0] == 0
-            or px.dtype != jnp.uint8
-        ):
-            raise ValueError(
-                f"obs['pixels'] (device array): expected shape (B, T, {s}, {s}, {c}) uint8 with T in {ts}; "
-                f"got shape {_fmt_shape(px.shape)} ({px.dtype})"
-            )
+        """``layout.prepare`` for frames already on a device (the MJX runner's history): the same
+        checks, no copy to the host; the program picks the model's frames itself."""
+        lay, px = self.layout, obs["pixels"]
+        batched = lay.check_pixels(px.shape, px.dtype)
+        px = jax.device_put(px if batched else px[None], self.device)
         extras = {name: np.asarray(obs[name]) for name, _ in lay.extras if name in obs}
-        inputs = {"history_frames": jax.device_put(px, self.device), **lay.prepare_extras(extras, True, px.shape[0])}
-        return inputs, True
+        return {"history_frames": px, **lay.prepare_extras(extras, batched, px.shape[0])}, batched
 
     def infer_batch(self, obs: Mapping[str, Any], seed: int | None = None) -> dict[str, np.ndarray]:
         """Batched request -> ``{"actions": (B, n_actions, act_dim)}`` (the interface of
@@ -551,7 +539,7 @@ class StreamingPolicy:
         """The equivalent stateless ``pixels`` (B, n_obs_steps, H, W, 3) (unbatched if pushes were)."""
         if not self.t:
             raise RuntimeError("StreamingPolicy: push at least one frame first")
-        if getattr(self, "_dev_hist", None) is not None and not self._frames:
+        if self._dev_hist is not None and not self._frames:
             return np.asarray(self._dev_hist)
         h = np.stack([self._frames[i] for i in self._window()], axis=1)
         return h if self._batched else h[0]
@@ -655,7 +643,7 @@ class StreamingPolicy:
                 f"obs_history['pixels']: expected (B, {n_obs}, {s}, {s}, {c}) uint8 (n_obs_steps = {n_obs}); "
                 f"got {_fmt_shape(hist.shape)} {hist.dtype}"
             )
-        prev = getattr(self, "_dev_hist", None)
+        prev = self._dev_hist
         ok = prev is not None and 0 < n_new < n_obs and prev.shape == hist.shape and bool(_continues(prev, hist, n_new))
         if ok:
             self.t += n_new
@@ -663,8 +651,7 @@ class StreamingPolicy:
             self.reset()
             self.t = n_obs
             self._batch, self._batched = hist.shape[0], True
-        self._dev_hist = hist
-        self._frames = {}  # this path keeps no host frames (history() reads the device history)
+        self._dev_hist = hist  # this path keeps no host frames (history() reads the device history)
         base = self.t - n_obs  # env-step index of hist[:, 0]
         extras = {}
         if any(name == "agent_pos" for name, _ in lay.extras):
