@@ -495,7 +495,7 @@ class UVA:
                 # per step only what depends on x: the step's time embedding comes in as a step
                 # input; cond_embed(z) and the concatenated adaLN kernels are computed once here.
                 # XLA:CPU does not merge the blocks' adaLN dots, and one wide dot is slower there
-                # (2-core CPU, 800 rows: 1.24 s vs 1.03 s for 10 steps): it keeps them per block.
+                # (2-core CPU, 800 rows x 10 steps: 1.13 s vs 0.83 s, benchmarks/head_ops.py): it keeps them per block.
                 pre, cz, kernel, bias = net.loop_parts(jnp.asarray(gd.loop_timesteps(d)), z)
                 if jax.default_backend() == "cpu":
                     f = lambda x, t, te: net.apply_y(x, te + cz)  # noqa: E731
