@@ -156,6 +156,10 @@ stage() {
     train_frames_gn) run train_frames_gn 420 python benchmarks/train_step.py --configs paper --batch 32 \
       --dtypes bfloat16 --inputs frames --dispatch masked --variant model.trunk.attention=pallas \
       --variant model.trunk.attention=pallas,model.vae.norm_one_pass=True --json "$D/train_step_frames_gn.json" ;;
+    # session 25 (2026-12-24): our flash kernels (29 % of the latent train step, ~160 TFLOP/s) at other block
+    # sizes / Triton warps / pipeline stages, at the trunk's training shape
+    flash_sweep) run flash_sweep 300 python benchmarks/flash_attention.py --batch 32 --seq 1024 --heads 12 --dim 64 \
+      --sweep grid --json "$D/flash_sweep.json" ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;

@@ -239,8 +239,9 @@ def _row_full_spec(n: int) -> pl.BlockSpec:
 _META = pl.BlockSpec((2,), lambda i, b, h: (0,))
 
 
-def _call(kernel, grid, in_specs, out_specs, out_shape, name: str):
-    """One of the three kernels on this backend (Triton on GPUs, the interpreter elsewhere)."""
+def _call(kernel, grid, in_specs, out_specs, out_shape, name: str, tune: tuple[int, int] = (4, 2)):
+    """One of the three kernels on this backend (Triton on GPUs, the interpreter elsewhere);
+    ``tune`` = (num_warps, num_stages) of its Triton launch."""
     return pl.pallas_call(
         kernel,
         grid=grid,
@@ -249,11 +250,11 @@ def _call(kernel, grid, in_specs, out_specs, out_shape, name: str):
         out_shape=out_shape,
         interpret=_interpret(),
         name=name,
-        **_compiler_params(4, 2),
+        **_compiler_params(*tune),
     )
 
 
-def _fwd(meta, q, k, v, *, n, threshold, bq, bk):
+def _fwd(meta, q, k, v, *, n, threshold, bq, bk, tune):
     b, n_pad, h, d = q.shape
     kern = functools.partial(
         _fwd_kernel, n=n, n_pad=n_pad, bk=bk, scale=1.0 / math.sqrt(d), threshold=threshold, heads=h
@@ -265,10 +266,11 @@ def _fwd(meta, q, k, v, *, n, threshold, bq, bk):
         [_seq_spec(bq, d), _row_spec(bq)],
         [jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((b, h, n_pad), jnp.float32)],
         "uva_flash_attention_fwd",
+        tune[:2],
     )(meta, q, k, v)
 
 
-def _bwd(meta, q, k, v, o, lse, do, *, n, threshold, bq, bk):
+def _bwd(meta, q, k, v, o, lse, do, *, n, threshold, bq, bk, tune):
     b, n_pad, h, d = q.shape
     delta = jnp.einsum("bnhd,bnhd->bhn", o.astype(jnp.float32), do.astype(jnp.float32))
     common = dict(n=n, n_pad=n_pad, scale=1.0 / math.sqrt(d), threshold=threshold, heads=h)
@@ -287,6 +289,7 @@ def _bwd(meta, q, k, v, o, lse, do, *, n, threshold, bq, bk):
         [_seq_spec(bk, d), _seq_spec(bk, d)],
         [jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)],
         "uva_flash_attention_dkdv",
+        tune[2:],
     )(meta, q, k, v, do, lse, delta)
     dq = _call(
         functools.partial(_dq_kernel, bk=bk, **common),
@@ -303,30 +306,31 @@ def _bwd(meta, q, k, v, o, lse, do, *, n, threshold, bq, bk):
         _seq_spec(bq, d),
         jax.ShapeDtypeStruct(q.shape, q.dtype),
         "uva_flash_attention_dq",
+        tune[2:],
     )(meta, q, k, v, do, lse, delta)
     return dq, dk, dv
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6, 7))
-def _flash(meta, q, k, v, n, threshold, bq, bk):
-    return _fwd(meta, q, k, v, n=n, threshold=threshold, bq=bq, bk=bk)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6, 7, 8))
+def _flash(meta, q, k, v, n, threshold, bq, bk, tune):
+    return _fwd(meta, q, k, v, n=n, threshold=threshold, bq=bq, bk=bk, tune=tune)[0]
 
 
-def _flash_fwd(meta, q, k, v, n, threshold, bq, bk):
-    o, lse = _fwd(meta, q, k, v, n=n, threshold=threshold, bq=bq, bk=bk)
+def _flash_fwd(meta, q, k, v, n, threshold, bq, bk, tune):
+    o, lse = _fwd(meta, q, k, v, n=n, threshold=threshold, bq=bq, bk=bk, tune=tune)
     return o, (meta, q, k, v, o, lse)
 
 
-def _flash_bwd(n, threshold, bq, bk, res, do):
+def _flash_bwd(n, threshold, bq, bk, tune, res, do):
     meta, q, k, v, o, lse = res
-    dq, dk, dv = _bwd(meta, q, k, v, o, lse, do, n=n, threshold=threshold, bq=bq, bk=bk)
+    dq, dk, dv = _bwd(meta, q, k, v, o, lse, do, n=n, threshold=threshold, bq=bq, bk=bk, tune=tune)
     return np.zeros(meta.shape, jax.dtypes.float0), dq, dk, dv
 
 
 _flash.defvjp(_flash_fwd, _flash_bwd)
 
 
-def _local(q, k, v, seed, b_offset, *, rate, block_q, block_k):
+def _local(q, k, v, seed, b_offset, *, rate, block_q, block_k, tune):
     b, n, h, d = q.shape
     blk = max(block_q, block_k)
     if blk % block_q or blk % block_k:
@@ -336,7 +340,7 @@ def _local(q, k, v, seed, b_offset, *, rate, block_q, block_k):
         pad = ((0, 0), (0, n_pad - n), (0, 0), (0, 0))
         q, k, v = (jnp.pad(x, pad) for x in (q, k, v))
     meta = jnp.stack([jnp.asarray(seed, jnp.uint32).astype(jnp.int32), jnp.asarray(b_offset, jnp.int32)])
-    out = _flash(meta, q, k, v, n, _threshold(rate), block_q, block_k)
+    out = _flash(meta, q, k, v, n, _threshold(rate), block_q, block_k, tune)
     return out[:, :n]
 
 
@@ -360,10 +364,17 @@ def flash_attention(
     rate: float,
     block_q: int = 128,
     block_k: int = 64,
+    tune: tuple[int, int, int, int] = (4, 2, 4, 2),
 ) -> Array:
     """softmax(q k^T / sqrt(d)) with probability dropout (``rate``, keyed by ``key``; none if
     ``key`` is None) @ v, layout (B, N, heads, d). Differentiable in q, k, v. Runs the Triton
-    kernels on GPUs, the same kernels through Pallas' interpreter elsewhere (slow; for tests)."""
+    kernels on GPUs, the same kernels through Pallas' interpreter elsewhere (slow; for tests).
+    ``tune`` = (num_warps, num_stages) of the forward kernel, then of the two backward kernels:
+    launch settings only, the values do not depend on them (nor on the block sizes)."""
+    if len(tune) != 4 or any(int(t) < 1 for t in tune):
+        raise ValueError(
+            f"flash_attention tune must be 4 positive ints (fwd warps, stages, bwd warps, stages), got {tune}"
+        )
     if q.shape != k.shape or q.shape != v.shape or q.ndim != 4:
         raise ValueError(
             f"flash_attention needs q, k, v of one shape (B, N, heads, d), got {q.shape} {k.shape} {v.shape}"
@@ -373,7 +384,7 @@ def flash_attention(
     seed = jnp.zeros((), jnp.uint32) if key is None else jax.random.bits(key, (), jnp.uint32)
     n = q.shape[1]
     bq, bk = (min(block_q, _pow2_at_least(n)), min(block_k, _pow2_at_least(n)))
-    local = functools.partial(_local, rate=rate, block_q=bq, block_k=bk)
+    local = functools.partial(_local, rate=rate, block_q=bq, block_k=bk, tune=tuple(int(t) for t in tune))
     axes = _batch_axes(q.shape[0])
     if not axes:
         return local(q, k, v, seed, 0)
