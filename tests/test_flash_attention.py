@@ -72,6 +72,11 @@ def test_mask_rate_keying_and_block_independence():
     assert not np.allclose(other, out[(16, 16)], atol=1e-3)
     with pytest.raises(ValueError, match="dropout rate"):
         fa.flash_attention(q, k, v, jax.random.key(0), rate=1.0)
+    # Triton launch settings are not part of the values
+    tuned = fa.flash_attention(q, k, v, jax.random.key(0), rate=0.2, block_q=16, block_k=16, tune=(8, 3, 8, 2))
+    np.testing.assert_array_equal(np.asarray(tuned), out[(16, 16)])
+    with pytest.raises(ValueError, match="tune must be 4 positive ints"):
+        fa.flash_attention(q, k, v, jax.random.key(0), rate=0.2, tune=(4, 2))
 
 
 def test_same_result_on_a_sharded_batch():
