@@ -237,9 +237,14 @@ def _cost(fn, args) -> dict:
 
     The arguments are placed on the CPU device, so the lowering's backend is the CPU client even on a
     GPU machine: ``Lowered.cost_analysis`` raises on the CUDA plugin (a PJRT C API backend), which is
-    why the floors printed ``nan`` on every GPU run before. The FLOP count does not depend on the
-    platform."""
-    flops = step_flops(fn.trace(*on_cpu(args)).lower())
+    why the floors printed ``nan`` on every GPU run before. The model is traced for the CPU too
+    (``layers.lowering_for``): on a GPU machine it would otherwise pick the cuDNN attention, which
+    has no CPU lowering (run 7's breakdown stages failed so). The FLOPs then count the attention's
+    two matmuls, which a cuDNN custom call would hide from the cost analysis."""
+    from uva_jax.models.layers import lowering_for
+
+    with lowering_for("cpu"):  # the CPU has no cuDNN attention: trace the kernel choices for it
+        flops = step_flops(fn.trace(*on_cpu(args)).lower())
     return {"gflop": flops / 1e9 if flops is not None else float("nan")}
 
 

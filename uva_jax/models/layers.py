@@ -6,8 +6,11 @@ deterministic / eval). That keeps modules plain pytrees of ``nnx.Param`` (tree-m
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import math
+from collections.abc import Iterator
 from typing import Any
 
 import jax
@@ -146,6 +149,27 @@ class GroupNorm(nnx.GroupNorm):
         return y.astype(out_dtype)
 
 
+_PLATFORM: contextvars.ContextVar[str | None] = contextvars.ContextVar("uva_trace_platform", default=None)
+
+
+def trace_platform() -> str:
+    """The platform the model's kernel choices are made for at trace time: JAX's default backend,
+    unless inside ``lowering_for``."""
+    return _PLATFORM.get() or jax.default_backend()
+
+
+@contextlib.contextmanager
+def lowering_for(platform: str) -> Iterator[None]:
+    """Trace the model's platform-dependent choices (the attention kernel, the sampling loop's adaLN
+    form) for ``platform`` instead of the default backend: for lowering on another device than the
+    default, e.g. a cost analysis on the host CPU of a GPU machine, whose lowering has no cuDNN."""
+    token = _PLATFORM.set(platform)
+    try:
+        yield
+    finally:
+        _PLATFORM.reset(token)
+
+
 def attention_kernel(mode: str, dtype: Any, dropping: bool) -> str:
     """Which kernel an attention call runs, decided at trace time: "pallas" (our flash kernels,
     dropout inside), "cudnn" (JAX's cuDNN flash kernel, no dropout), "xla_dropout" (XLA with the
@@ -153,7 +177,7 @@ def attention_kernel(mode: str, dtype: Any, dropping: bool) -> str:
     if mode == "pallas" and dropping:
         return "pallas"
     flash_ok = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
-    if mode != "xla" and not (mode == "auto" and dropping) and flash_ok and jax.default_backend() == "gpu":
+    if mode != "xla" and not (mode == "auto" and dropping) and flash_ok and trace_platform() == "gpu":
         return "cudnn"
     return "xla_dropout" if dropping else "xla"
 

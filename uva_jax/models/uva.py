@@ -35,7 +35,7 @@ from uva_jax.models import diffusion as gd
 from uva_jax.models import masking
 from uva_jax.models.action_head import ActionAggregator
 from uva_jax.models.diffusion_head import SimpleMLPAdaLN
-from uva_jax.models.layers import floating_cast
+from uva_jax.models.layers import floating_cast, trace_platform
 from uva_jax.models.modes import NEEDS_ACTIONS, mode_id, mode_spec, mode_tables
 from uva_jax.models.preprocess import resize_bilinear, to_model_range, to_unit_range
 from uva_jax.models.spec import check_inputs
@@ -66,7 +66,7 @@ def per_block_adaln() -> bool:
     """Whether a sampling loop without precomputed modulations keeps one adaLN dot per block (the
     CPU, where one wide dot measured slower) rather than the concatenated kernel (GPUs). A function
     so that tests can take the other branch on the CPU."""
-    return jax.default_backend() == "cpu"
+    return trace_platform() == "cpu"
 
 
 class UVANet(nnx.Module):
