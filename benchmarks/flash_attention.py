@@ -36,7 +36,7 @@ def main() -> int:
     p.add_argument("--rate", type=float, default=0.1)
     p.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"])
     p.add_argument("--reps", type=int, default=10)
-    p.add_argument("--blocks", default="128,64", help="block_q,block_k of the kernels")
+    p.add_argument("--blocks", default="64,64", help="block_q,block_k of the kernels")
     p.add_argument("--tune", default="4,2,4,2", help="num_warps,num_stages of the forward, then the backward kernels")
     p.add_argument(
         "--sweep",
