@@ -274,8 +274,8 @@ def test_attention_kernel_choice():
 
 
 def test_dropout_rng_option():
-    """trunk.dropout_rng=rbg: training forward draws other (but deterministic) dropout masks; eval
-    (no key) is unchanged; an unknown value is a clear config error."""
+    """trunk.dropout_rng=rbg / hash: training forward draws other (but deterministic) dropout masks;
+    eval (no key) is unchanged; an unknown value is a clear config error."""
     import dataclasses
 
     import jax.numpy as jnp
@@ -287,8 +287,7 @@ def test_dropout_rng_option():
     from uva_jax.models.trunk import Trunk, TrunkInputs
 
     cfg = model_config(load_config("configs/uva_pusht.py:tiny"))
-    rbg = dataclasses.replace(cfg, trunk=dataclasses.replace(cfg.trunk, dropout_rng="rbg"))
-    t_a, t_b = Trunk(cfg, rngs=nnx.Rngs(0)), Trunk(rbg, rngs=nnx.Rngs(0))
+    t_a = Trunk(cfg, rngs=nnx.Rngs(0))
     n, s = cfg.n_future, cfg.tokens_per_frame
     r = np.random.default_rng(0)
     c = cfg.vae.z_channels
@@ -301,10 +300,14 @@ def test_dropout_rng_option():
         actions_real=True,
     )
     k = jax.random.key(1)
-    np.testing.assert_array_equal(np.asarray(t_a(inp)), np.asarray(t_b(inp)))  # eval: same
-    za, zb, zb2 = t_a(inp, k), t_b(inp, k), t_b(inp, k)
-    np.testing.assert_array_equal(np.asarray(zb), np.asarray(zb2))  # deterministic per key
-    assert not np.allclose(np.asarray(za), np.asarray(zb))  # other masks
+    za = t_a(inp, k)
+    for impl in ("rbg", "hash"):
+        other = dataclasses.replace(cfg, trunk=dataclasses.replace(cfg.trunk, dropout_rng=impl))
+        t_b = Trunk(other, rngs=nnx.Rngs(0))
+        np.testing.assert_array_equal(np.asarray(t_a(inp)), np.asarray(t_b(inp)))  # eval: same
+        zb, zb2 = t_b(inp, k), t_b(inp, k)
+        np.testing.assert_array_equal(np.asarray(zb), np.asarray(zb2))  # deterministic per key
+        assert not np.allclose(np.asarray(za), np.asarray(zb))  # other masks
     with pytest.raises(ValueError, match="trunk.dropout_rng"):
         uva_config_from_dict({"trunk": {"dropout_rng": "philox"}})
 

@@ -97,7 +97,9 @@ class TrunkConfig:
     attention: str = "auto"
     # PRNG behind the blocks' dropout masks: "threefry" (JAX's default; identical on any mesh) or
     # "rbg" (XLA's RngBitGenerator, Philox on GPUs: far fewer integer ops per random bit, a speed
-    # option; masks differ from threefry's, and may differ between shardings).
+    # option; masks differ from threefry's, and may differ between shardings) or "hash" (a counter
+    # hash of each element's index, uva_jax.models.hash_prng: ~12 integer ops per word, fused into
+    # the mask's consumer; identical on any mesh; a speed option).
     dropout_rng: str = "threefry"
 
 
@@ -285,8 +287,8 @@ class UVAConfig:
                 err(f"{name}.sample_precompute_mib", f"must be >= 0 (0 = never), got {h.sample_precompute_mib}")
             if h.sample_unroll < 0:
                 err(f"{name}.sample_unroll", f"must be >= 0 (0 = fully unrolled), got {h.sample_unroll}")
-        if self.trunk.dropout_rng not in ("threefry", "rbg"):
-            err("trunk.dropout_rng", f"unsupported {self.trunk.dropout_rng!r} (threefry | rbg)")
+        if self.trunk.dropout_rng not in ("threefry", "rbg", "hash"):
+            err("trunk.dropout_rng", f"unsupported {self.trunk.dropout_rng!r} (threefry | rbg | hash)")
         if self.compute_dtype not in ("float32", "bfloat16", "float16"):
             err("compute_dtype", f"unsupported {self.compute_dtype!r}")
         if self.mode_dispatch not in ("switch", "masked"):

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from uva_jax.config import UVAConfig
+from uva_jax.models.hash_prng import hash_key
 from uva_jax.models.layers import Block, normal_002, split_or_none, xavier_linear
 
 Array = jax.Array
@@ -142,6 +143,8 @@ class Trunk(nnx.Module):
         if key is not None and self.cfg.trunk.dropout_rng == "rbg":
             # an rbg-typed key: every split / bernoulli below it draws through RngBitGenerator
             key = jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
+        elif key is not None and self.cfg.trunk.dropout_rng == "hash":
+            key = hash_key(key)  # every split / bernoulli below it draws through the counter hash
         keys = split_or_none(key, len(blocks))
         for blk, k in zip(blocks, keys, strict=True):
             if self.cfg.trunk.remat:
