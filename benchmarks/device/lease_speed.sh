@@ -10,6 +10,8 @@
 #   STAGES="official_latency_b1 latency_b1 latency_b1_convfusion env50 eval50_hist eval50_cb b50_gn b50_convfusion official_train train_frames_gn"
 #   (env50 / eval50_cb: whole loops as CUDA graphs, retried with the default physics of 2026-12-24, which has no
 #   solver while loop left; run 2's try had the Newton loops)
+#   after session 25 (run 7; step noise before the sampling loop, 64 x 64 flash blocks, hash dropout, floors fixed):
+#   STAGES="official_latency_b1 latency_b1 host_b1 official_train train_hash b50_gn eval50_hist b50_convfusion"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
@@ -160,6 +162,18 @@ stage() {
     # sizes / Triton warps / pipeline stages, at the trunk's training shape
     flash_sweep) run flash_sweep 300 python benchmarks/flash_attention.py --batch 32 --seq 1024 --heads 12 --dim 64 \
       --sweep grid --json "$D/flash_sweep.json" ;;
+    # the B = 1 call's wall time beyond the GPU's work: the program with new vs the same device inputs
+    # (command buffers re-recorded when their buffers move?), dispatch, host copies; default and conv fusion
+    host_b1) run host_b1 150 python benchmarks/policy_host.py --config paper --dtype bf16 --batch 1 --steps 16 \
+      --json "$D/policy_host_b1.json"
+      run host_b1_cf 150 env XLA_FLAGS="$CF" python benchmarks/policy_host.py --config paper --dtype bf16 --batch 1 \
+      --steps 16 --json "$D/policy_host_b1_cf.json" ;;
+    # session 25: the counter-hash dropout masks (model.trunk.dropout_rng=hash) and the one-pass VAE GroupNorm
+    # beside the Pallas default (now 64 x 64 flash blocks), from the latent cache and from frames
+    train_hash) run train_hash 700 python benchmarks/train_step.py --configs paper --batch 32 --dtypes bfloat16 \
+      --inputs latents,frames --dispatch masked --variant model.trunk.attention=pallas \
+      --variant model.trunk.attention=pallas,model.trunk.dropout_rng=hash,model.vae.norm_one_pass=True \
+      --profile /tmp/prof_train_hash --json "$D/train_step_hash.json" ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;
