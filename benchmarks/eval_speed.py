@@ -11,7 +11,11 @@ episode runs to the limit: 38 policy calls of the whole batch, 8 actions execute
 * ``cold_s``: the first evaluation, compiling the policy programs and the env's chunk scan;
 * ``warm_s``: the median of ``--warm`` more evaluations (other keys), everything compiled;
 * ``policy_s`` / ``env_s``: the warm run's time inside the policy calls (host frames in -> env-unit
-  actions out) and the rest (env chunks on the device, history bookkeeping on the host).
+  actions out) and the rest (env chunks on the device, history bookkeeping on the host);
+  ``chunks_s``: of ``env_s``, the time inside the env chunks (their program and the rewards / done
+  back to the host); the remainder is the runner's own work;
+* ``--profile DIR``: one more warm evaluation of the first row under the profiler (a perfetto
+  trace for ``kernel_profile.py --timeline``).
 
 ``stateless`` is ``serving.Policy.runner_policy`` (every call encodes the model's 4 history frames);
 ``streaming`` is ``serving.StreamingPolicy.runner_policy`` (history moments kept: 2 new frames per
@@ -68,15 +72,63 @@ class Timed:
         return out
 
 
-def run_row(backend, runner_policy, init, seeds, rc: RunnerConfig, warm: int) -> dict:
-    runs = []
-    for rep in range(1 + warm):
-        timed = Timed(runner_policy)
+class TimedBackend:
+    """The MJX backend, adding up the wall time of its env chunks (the chunk's program and the
+    rewards / done / coverage back to the host); everything else passes through."""
+
+    def __init__(self, backend):
+        self.backend, self.seconds = backend, 0.0
+
+    def reset(self, *a, **k):
+        return self.backend.reset(*a, **k)
+
+    def step_chunk(self, actions):
         t0 = time.perf_counter()
-        res = evaluate(backend, timed, None, init, jax.random.key(rep), seeds=seeds, config=rc)
+        out = self.backend.step_chunk(actions)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    def step_chunk_device(self, actions):
+        t0 = time.perf_counter()
+        out = self.backend.step_chunk_device(actions)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    @property
+    def shard(self):
+        return self.backend.shard
+
+
+def run_row(backend, runner_policy, init, seeds, rc: RunnerConfig, warm: int, profile: str | None = None) -> dict:
+    runs = []
+    for rep in range(1 + warm + bool(profile)):
+        timed, tb = Timed(runner_policy), TimedBackend(backend)
+        traced = profile is not None and rep == 1 + warm  # one more warm run under the profiler
+        t0 = time.perf_counter()
+        if traced:
+            import os
+
+            os.makedirs(profile, exist_ok=True)
+            with jax.profiler.trace(profile, create_perfetto_trace=True):
+                res = evaluate(tb, timed, None, init, jax.random.key(rep), seeds=seeds, config=rc)
+            print(f"    profiled run {rep}: {time.perf_counter() - t0:.2f} s -> {profile}", file=sys.stderr)
+            continue
+        res = evaluate(tb, timed, None, init, jax.random.key(rep), seeds=seeds, config=rc)
         wall = time.perf_counter() - t0
-        runs.append({"wall_s": wall, "policy_s": timed.seconds, "calls": timed.calls, "score": res.mean_score})
-        print(f"    run {rep}: {wall:.2f} s (policy {timed.seconds:.2f} s, {timed.calls} calls)", file=sys.stderr)
+        runs.append(
+            {
+                "wall_s": wall,
+                "policy_s": timed.seconds,
+                "chunks_s": tb.seconds,
+                "calls": timed.calls,
+                "score": res.mean_score,
+            }
+        )
+        print(
+            f"    run {rep}: {wall:.2f} s (policy {timed.seconds:.2f} s, env chunks {tb.seconds:.2f} s, "
+            f"{timed.calls} calls)",
+            file=sys.stderr,
+        )
     warm_runs = runs[1:] or runs
     mid = sorted(warm_runs, key=lambda r: r["wall_s"])[len(warm_runs) // 2]
     return {
@@ -85,6 +137,7 @@ def run_row(backend, runner_policy, init, seeds, rc: RunnerConfig, warm: int) ->
         "warm_all_s": [r["wall_s"] for r in warm_runs],
         "policy_s": mid["policy_s"],
         "env_s": mid["wall_s"] - mid["policy_s"],
+        "chunks_s": mid["chunks_s"],  # of env_s: inside the env chunks (program + rewards to the host)
         "calls": mid["calls"],
         "per_call_ms": 1e3 * mid["policy_s"] / max(1, mid["calls"]),
         "mean_score": mid["score"],
@@ -112,6 +165,7 @@ def main(argv=None) -> int:
         "--dynamics", default=phys.DEFAULT_DYNAMICS, help="PushT physics (uva_jax.envs.pusht_physics.DYNAMICS)"
     )
     p.add_argument("--solver", default=None, help="ITERATIONS,LS_ITERATIONS[,PASSES] of MJX's Newton solver")
+    p.add_argument("--profile", default=None, help="trace one more warm evaluation of the first row into DIR")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     if args.solver:
@@ -163,7 +217,8 @@ def main(argv=None) -> int:
                         raise SystemExit(f"--history: unknown {where!r} (device | host)")
                     rcw = dataclasses.replace(rc, device_history=where == "device")
                     print(f"  {args.config} {dname} {steps} steps {kind_}, history on {where}", file=sys.stderr)
-                    r = run_row(backend, rp, init, seeds, rcw, args.warm)
+                    prof, args.profile = args.profile, None  # the first row only
+                    r = run_row(backend, rp, init, seeds, rcw, args.warm, prof)
                     row = {"config": args.config, "dtype": dname, "steps": steps, "policy": kind_, "history": where}
                     rows.append({**row, **r})
                     print(f"  {rows[-1]}", file=sys.stderr)
@@ -176,12 +231,12 @@ def main(argv=None) -> int:
     )
     print(
         f"{'dtype':<6}{'steps':>6}  {'policy':<10}{'history':<8}{'cold s':>8}{'warm s':>8}{'policy s':>10}{'env s':>7}"
-        f"{'calls':>6}{'ms/call':>9}"
+        f"{'chunks s':>9}{'calls':>6}{'ms/call':>9}"
     )
     for r in rows:
         print(
             f"{r['dtype']:<6}{r['steps']:>6}  {r['policy']:<10}{r['history']:<8}{r['cold_s']:>8.2f}{r['warm_s']:>8.2f}"
-            f"{r['policy_s']:>10.2f}{r['env_s']:>7.2f}{r['calls']:>6}{r['per_call_ms']:>9.1f}"
+            f"{r['policy_s']:>10.2f}{r['env_s']:>7.2f}{r['chunks_s']:>9.2f}{r['calls']:>6}{r['per_call_ms']:>9.1f}"
         )
     dump()
     return 0

@@ -249,8 +249,14 @@ if __name__ == "__main__":
     ap.add_argument("calls", nargs="?", type=int, default=1, help="calls in the trace (for the per-call figures)")
     ap.add_argument("--timeline", type=int, metavar="CALL", default=None, help="one call's launches and idle gaps")
     ap.add_argument("--min-gap-ms", type=float, default=0.0, help="--timeline: list launches after gaps this long")
+    ap.add_argument(
+        "--idle-us",
+        type=float,
+        default=1500.0,
+        help="--timeline: an idle gap this long separates two calls (1e12: the whole trace as call 0)",
+    )
     a = ap.parse_args()
     if a.timeline is None:
         print(format_summary(summarize_trace(a.trace, a.calls)))
     else:
-        print(format_timeline(timeline(a.trace, a.timeline), a.min_gap_ms))
+        print(format_timeline(timeline(a.trace, a.timeline, a.idle_us), a.min_gap_ms))

@@ -11,7 +11,7 @@
 #   (env50 / eval50_cb: whole loops as CUDA graphs, retried with the default physics of 2026-12-24, which has no
 #   solver while loop left; run 2's try had the Newton loops)
 #   after session 25 (run 7; step noise before the sampling loop, 64 x 64 flash blocks, hash dropout, floors fixed):
-#   STAGES="official_latency_b1 latency_b1 host_b1 official_train train_hash b50_gn eval50_hist b50_convfusion"
+#   STAGES="official_latency_b1 latency_b1 host_b1 official_train train_hash b50_gn eval50_prof b50_convfusion"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
@@ -174,6 +174,14 @@ stage() {
       --inputs latents,frames --dispatch masked --variant model.trunk.attention=pallas \
       --variant model.trunk.attention=pallas,model.trunk.dropout_rng=hash,model.vae.norm_one_pass=True \
       --profile /tmp/prof_train_hash --json "$D/train_step_hash.json" ;;
+    # the 50-episode eval's device timeline (one warm run traced): where the device idles between the policy
+    # calls and the env chunks (the runner's host syncs; ~0.46 s of env + runner time is not the env's work)
+    eval50_prof) run eval50_prof 300 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
+      --steps 100 --policies streaming --warm 1 --compilation-cache "$CACHE" --profile /tmp/prof_eval \
+      --json "$D/eval_speed_prof.json"
+      T=$(find /tmp/prof_eval -name perfetto_trace.json.gz | head -1)
+      [ -n "$T" ] && run eval50_timeline 200 python benchmarks/kernel_profile.py "$T" --timeline 0 --idle-us 1e12 \
+        --min-gap-ms 0.5 ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;
