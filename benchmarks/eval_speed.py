@@ -71,6 +71,19 @@ class Timed:
         self.calls += 1
         return out
 
+    def __getattr__(self, name):
+        if name == "device_call" and hasattr(self.policy, "device_call"):
+            return self._device_call
+        raise AttributeError(name)
+
+    def _device_call(self, obs_history, key, continues=None):
+        # the pipelined runner: nothing waits for the device, so this is the host's dispatch time only
+        t0 = time.perf_counter()
+        out = self.policy.device_call(obs_history, key, continues)
+        self.seconds += time.perf_counter() - t0
+        self.calls += 1
+        return out
+
 
 class TimedBackend:
     """The MJX backend, adding up the wall time of its env chunks (the chunk's program and the
@@ -91,6 +104,12 @@ class TimedBackend:
     def step_chunk_device(self, actions):
         t0 = time.perf_counter()
         out = self.backend.step_chunk_device(actions)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    def step_chunk_async(self, actions):  # the pipelined runner: dispatch time only
+        t0 = time.perf_counter()
+        out = self.backend.step_chunk_async(actions)
         self.seconds += time.perf_counter() - t0
         return out
 
@@ -156,7 +175,9 @@ def main(argv=None) -> int:
     p.add_argument(
         "--history",
         default="device",
-        help="where the runner keeps the observation history: device (jax arrays), host (numpy), or both",
+        help="where the runner keeps the observation history: device (jax arrays), host (numpy), pipelined (on the"
+        " device, and no host sync inside the loop: RunnerConfig.pipelined; its policy / chunk seconds are the"
+        " host's dispatch time only), comma-separated",
     )
     p.add_argument("--warm", type=int, default=2, help="warm evaluations after the cold one")
     p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
@@ -213,9 +234,9 @@ def main(argv=None) -> int:
                 else:
                     raise SystemExit(f"--policies: unknown {kind_!r} (stateless | streaming)")
                 for where in csv(args.history):
-                    if where not in ("device", "host"):
-                        raise SystemExit(f"--history: unknown {where!r} (device | host)")
-                    rcw = dataclasses.replace(rc, device_history=where == "device")
+                    if where not in ("device", "host", "pipelined"):
+                        raise SystemExit(f"--history: unknown {where!r} (device | host | pipelined)")
+                    rcw = dataclasses.replace(rc, device_history=where != "host", pipelined=where == "pipelined")
                     print(f"  {args.config} {dname} {steps} steps {kind_}, history on {where}", file=sys.stderr)
                     prof, args.profile = args.profile, None  # the first row only
                     r = run_row(backend, rp, init, seeds, rcw, args.warm, prof)

@@ -137,3 +137,79 @@ def test_mjx_device_history_equals_the_host_history():
     np.testing.assert_array_equal(dev.max_reward, host.max_reward)
     np.testing.assert_array_equal(dev.videos[0], host.videos[0])
     assert dev.videos[0].shape == (13, 96, 96, 3)
+
+
+class _ScriptedBackend:
+    """A device backend whose episode i succeeds at env step ``succeed_at[i]`` (never if < 0); its
+    reward rises by 0.01 a step; frames carry the step number."""
+
+    shard = False
+
+    def __init__(self, succeed_at):
+        self.succeed_at = np.asarray(succeed_at)
+        self.t = 0
+
+    def reset(self, init_states, goals=None):
+        self.t = 0
+        return self._obs(np.zeros((len(self.succeed_at), 1), np.int32))[0]
+
+    def _obs(self, ts):
+        n, k = ts.shape
+        px = np.broadcast_to((ts % 251).astype(np.uint8)[:, :, None, None, None], (n, k, 4, 4, 3)).copy()
+        pos = np.stack([ts, -ts], -1).astype(np.float32)
+        return {"pixels": px[:, 0], "agent_pos": pos[:, 0]}, {"pixels": px, "agent_pos": pos}
+
+    def _chunk(self, actions):
+        n, k, _ = np.shape(actions)
+        ts = self.t + 1 + np.arange(k)[None].repeat(n, 0)
+        self.t += k
+        hit = (self.succeed_at[:, None] >= 0) & (ts >= self.succeed_at[:, None])
+        rew = np.where(hit, 1.0, 0.01 * ts).astype(np.float32)
+        return self._obs(ts)[1], rew, hit.astype(np.float32)
+
+    def step_chunk(self, actions):
+        obs, rew, done = self._chunk(actions)
+        return obs, rew, done > 0, rew
+
+    def step_chunk_device(self, actions):
+        obs, rew, done = self._chunk(actions)
+        return {k: jax.numpy.asarray(v) for k, v in obs.items()}, rew, done > 0, rew
+
+    def step_chunk_async(self, actions):
+        obs, rew, done = self._chunk(np.asarray(actions))
+        dev = jax.numpy.asarray
+        return {k: dev(v) for k, v in obs.items()}, dev(rew), dev(done), dev(rew)
+
+
+def test_pipelined_runner_equals_the_synchronous_loop():
+    """RunnerConfig.pipelined (actions, scores and the early-exit check on the device, read a chunk
+    late): the same scores, steps and videos as the synchronous loop, with episodes that succeed
+    mid-chunk, at a chunk's end, never, and all of them early (the extra chunk changes nothing)."""
+    seen = []
+
+    def run(params, hist, key):
+        return np.repeat(np.asarray(hist["agent_pos"])[:, -1:], 3, axis=1)
+
+    def device_call(hist, key, continues):
+        seen.append(continues)
+        return jax.numpy.repeat(hist["agent_pos"][:, -1:], 3, axis=1)
+
+    run.accepts_device_arrays = True
+    run.device_call = device_call
+    cfg = RunnerConfig(n_obs_steps=2, n_action_steps=3, max_steps=20, n_video=3, progress=False)
+    for succeed_at in ([5, 9, -1, 2], [2, 3, 4, 6]):
+        n = len(succeed_at)
+        init = np.zeros((n, 5), np.float32)
+        results = {}
+        for name, c in (("sync", dataclasses.replace(cfg, pipelined=False)), ("pipelined", cfg)):
+            seen.clear()
+            results[name] = evaluate(_ScriptedBackend(succeed_at), run, None, init, jax.random.key(0), config=c)
+        a, b = results["sync"], results["pipelined"]
+        np.testing.assert_array_equal(a.max_reward, b.max_reward)
+        np.testing.assert_array_equal(a.success, b.success)
+        np.testing.assert_array_equal(a.steps, b.steps)
+        for va, vb in zip(a.videos, b.videos, strict=True):
+            np.testing.assert_array_equal(va, vb)
+        assert seen[0] is None and set(seen[1:]) <= {3, 2}  # the first call, then the steps moved on
+    assert list(results["sync"].steps) == [2, 3, 4, 6] and results["sync"].success.all()
+    assert len(seen) == 3  # success at step 6 (chunk 2): chunk 3 runs while its flag is read

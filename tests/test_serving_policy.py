@@ -221,6 +221,33 @@ def test_runner_policies_on_a_device_history_equal_the_host_path(setup):
         run(None, {"pixels": jax.numpy.zeros((3, 4, 32, 32, 3), jax.numpy.float32)}, key)
 
 
+def test_device_calls_leave_actions_on_the_device_and_trust_the_runner(setup):
+    """The pipelined runner's ``device_call``: the same actions as the runner policy's call, as
+    device arrays; the streaming one takes the runner's ``continues`` (env steps moved on) instead
+    of its device-side check, encoding only new frames, and starts over without it."""
+    _, _, pol = setup
+    sp = StreamingPolicy(pol)
+    run, ref = sp.runner_policy(), pol.runner_policy()
+    seq = frames((9, 3, 32, 32, 3), seed=7)
+    hist = np.repeat(seq[0][:, None], 4, axis=1)
+    encoded = []
+    for c in range(4):
+        key = jax.random.fold_in(jax.random.key(4), c)
+        want = ref(None, {"pixels": hist}, key)
+        got_ref = ref.device_call({"pixels": jax.numpy.asarray(hist)}, key)
+        got = run.device_call({"pixels": jax.numpy.asarray(hist)}, key, None if c == 0 else 2)
+        assert isinstance(got, jax.Array) and isinstance(got_ref, jax.Array)
+        close(np.asarray(got_ref), want)
+        close(np.asarray(got), want)
+        encoded.append(sp.last_encoded)
+        hist = np.concatenate([hist, seq[1 + 2 * c : 3 + 2 * c].transpose(1, 0, 2, 3, 4)], axis=1)[:, -4:]
+    assert encoded == [2, 1, 1, 1]
+    key = jax.random.key(12)
+    other = frames((3, 4, 32, 32, 3), seed=9)  # the runner says: not a continuation (3 steps moved on)
+    close(np.asarray(run.device_call({"pixels": jax.numpy.asarray(other)}, key, 3)), ref(None, {"pixels": other}, key))
+    assert sp.last_encoded == 2
+
+
 def test_enable_compilation_cache(tmp_path):
     old = jax.config.jax_compilation_cache_dir
     try:

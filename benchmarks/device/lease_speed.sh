@@ -174,10 +174,11 @@ stage() {
       --inputs latents,frames --dispatch masked --variant model.trunk.attention=pallas \
       --variant model.trunk.attention=pallas,model.trunk.dropout_rng=hash,model.vae.norm_one_pass=True \
       --profile /tmp/prof_train_hash --json "$D/train_step_hash.json" ;;
-    # the 50-episode eval's device timeline (one warm run traced): where the device idles between the policy
-    # calls and the env chunks (the runner's host syncs; ~0.46 s of env + runner time is not the env's work)
+    # the 50-episode eval, pipelined (RunnerConfig.pipelined: no host sync inside the loop, session 25) beside the
+    # synchronous device-history loop, and the pipelined row's device timeline (one more warm run traced)
     eval50_prof) run eval50_prof 300 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
-      --steps 100 --policies streaming --warm 1 --compilation-cache "$CACHE" --profile /tmp/prof_eval \
+      --steps 100 --policies streaming --history pipelined,device --warm 2 --compilation-cache "$CACHE" \
+      --profile /tmp/prof_eval \
       --json "$D/eval_speed_prof.json"
       T=$(find /tmp/prof_eval -name perfetto_trace.json.gz | head -1)
       [ -n "$T" ] && run eval50_timeline 200 python benchmarks/kernel_profile.py "$T" --timeline 0 --idle-us 1e12 \

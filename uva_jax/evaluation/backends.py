@@ -66,6 +66,13 @@ class MJXBackend:
         obs, rew, done, cov = self.step_chunk_device(actions)
         return jax.tree_util.tree_map(np.asarray, obs), rew, done, cov
 
+    def step_chunk_async(self, actions: Any):
+        """``step_chunk`` with everything left on the device (jax arrays; ``actions`` may be one):
+        nothing waits for the device."""
+        a = actions if isinstance(actions, jax.Array) else np.asarray(actions, np.float32)
+        self.state, obs, rew, done, cov = self._chunk(self.state, self._place(a.astype(jnp.float32)))
+        return obs, rew, done, cov
+
     def step_chunk_device(self, actions: np.ndarray):
         """``step_chunk`` with the observations left on the device (jax arrays, (N, k, ...)); the
         rewards / done / coverage come back as numpy."""

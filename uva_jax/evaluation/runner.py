@@ -14,6 +14,17 @@ The history is numpy, except for a policy marked ``accepts_device_arrays`` (the 
 ``runner_policy()``) on a backend with ``step_chunk_device`` (MJX): the history then stays on the
 device as jax arrays and only actions, rewards and the video episodes' frames cross to the host
 (at 50 envs and 256 px, 8 steps of frames are ~80 MB per call).
+
+**Pipelined** (``RunnerConfig.pipelined``, on by default): where the history is on the device and
+the policy also offers ``device_call(obs_history, key, continues) -> actions`` (a device array;
+the serving policies' ``runner_policy()`` do), nothing waits for the device inside the loop: the
+actions go from the policy to the env chunk on the device, the scores are kept there, and the
+early-exit check reads the previous chunk's "all succeeded" while the current chunk runs. The host
+enqueues call after call, so its own work (dispatch, bookkeeping) overlaps the device's. The
+results are those of the synchronous loop: after every episode has succeeded at most one more
+chunk runs, and it changes nothing (done episodes are frozen and no longer counted). ``continues``
+tells a streaming policy how many env steps its history moved on since its last call (None at
+the first call), so it need not check on the device.
 """
 
 from __future__ import annotations
@@ -45,6 +56,7 @@ class RunnerConfig:
     video_fps: int = 10
     progress: bool = True
     device_history: bool = True  # keep the history on the device where the policy and backend allow it
+    pipelined: bool = True  # with a device history: no host sync inside the loop (see the module doc)
 
 
 @dataclasses.dataclass
@@ -165,6 +177,12 @@ def evaluate(
     bar = StepBar(  # "compiling" during the first policy call
         total=n_calls, desc=f"eval {n} episodes", unit="call", leave=False, disable=not config.progress
     )
+    if on_device and config.pipelined and hasattr(policy, "device_call") and hasattr(backend, "step_chunk_async"):
+        res = _evaluate_pipelined(backend, policy.device_call, hist, keys, key, n, nv, n_calls, config, bar)
+        bar.close()
+        max_reward, success, steps, tail = res
+        clips = [np.stack([v[0], *t]) for v, t in zip(videos, tail, strict=True)]
+        return EvalResult(seeds, max_reward, success, steps, clips)
     t = 0
     for c in range(n_calls):
         k = min(config.n_action_steps, config.max_steps - t)
@@ -194,6 +212,50 @@ def evaluate(
             break
     bar.close()
     return EvalResult(seeds, max_reward, success, steps, [np.stack(v) for v in videos])
+
+
+def _evaluate_pipelined(backend, call, hist, keys, key, n, nv, n_calls, config, bar):
+    """``evaluate``'s loop without host syncs (the module doc): (max_reward, success, steps, each
+    video episode's frames after the first)."""
+    max_r = jnp.zeros(n, jnp.float32)
+    succ = jnp.zeros(n, bool)
+    steps = jnp.zeros(n, jnp.int32)
+    parts: list[tuple[jax.Array, jax.Array, jax.Array]] = []
+    all_done_prev = None
+    t, moved = 0, None
+    for c in range(n_calls):
+        k = min(config.n_action_steps, config.max_steps - t)
+        chunk = call(hist, jax.random.fold_in(key, c), moved)
+        if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[1] < k or chunk.shape[2] != 2:
+            raise ValueError(f"policy returned actions of shape {chunk.shape}; expected ({n}, >={k}, 2)")
+        obs_seq, rew, done, _ = backend.step_chunk_async(chunk[:, :k])
+        hist = _roll_history(hist, {k_: obs_seq[k_] for k_ in keys}, config.n_obs_steps)
+        was_done = succ
+        max_r, succ, steps, first = _book(max_r, succ, steps, rew, done)
+        if nv:
+            parts.append((obs_seq["pixels"][:nv], was_done[:nv], first[:nv]))
+        t, moved = t + k, k
+        bar.update(1)
+        if all_done_prev is not None and bool(all_done_prev):  # the last chunk's, read while this one runs
+            break
+        all_done_prev = succ.all()
+    tail: list[list[np.ndarray]] = [[] for _ in range(nv)]
+    for px, wd, fi in parts:
+        px, wd, fi = np.asarray(px), np.asarray(wd), np.asarray(fi)
+        for i in range(nv):
+            if not wd[i]:
+                tail[i].extend(px[i, : fi[i]])
+    return np.asarray(max_r), np.asarray(succ), np.asarray(steps), tail
+
+
+@jax.jit
+def _book(max_r, succ, steps, rew, done):
+    """One chunk's scores on the device, as the synchronous loop keeps them on the host."""
+    done = done > 0
+    k = rew.shape[1]
+    first = jnp.where(done.any(1), done.argmax(1) + 1, k).astype(jnp.int32)
+    steps = steps + jnp.where(succ, 0, first)
+    return jnp.maximum(max_r, rew.max(1)), succ | done.any(1), steps, first
 
 
 @functools.partial(jax.jit, static_argnums=1)

@@ -339,6 +339,17 @@ class Policy:
 
         ``key``: int seed, ``jax.random.key`` or uint32 key data; None: a fresh key per call."""
         t0 = time.perf_counter()
+        out, batched, compile_ms, t1 = self._dispatch(obs, key)
+        actions = np.asarray(out["actions"])
+        t2 = time.perf_counter()
+        timing = {"infer_ms": (t2 - t0) * 1e3, "program_ms": (t2 - t1) * 1e3, "batch_size": int(actions.shape[0])}
+        if compile_ms:
+            timing["compile_ms"] = compile_ms
+        return {"actions": actions if batched else actions[0], "timing": timing}
+
+    def _dispatch(self, obs: Mapping[str, Any], key: Any) -> tuple[dict[str, Any], bool, float, float]:
+        """Check the request and start the program: (its outputs on the device, batched, compile
+        ms, the time the program was called); nothing waits for the device."""
         if isinstance(obs, Mapping) and isinstance(obs.get("pixels"), jax.Array):
             inputs, batched = self._device_inputs(obs)
         else:
@@ -346,13 +357,13 @@ class Policy:
         key = self._key_input(key)
         fn, compile_ms = self.compiled(inputs, key)
         t1 = time.perf_counter()
-        out = fn(self._leaves, inputs, key)
-        actions = np.asarray(out["actions"])
-        t2 = time.perf_counter()
-        timing = {"infer_ms": (t2 - t0) * 1e3, "program_ms": (t2 - t1) * 1e3, "batch_size": int(actions.shape[0])}
-        if compile_ms:
-            timing["compile_ms"] = compile_ms
-        return {"actions": actions if batched else actions[0], "timing": timing}
+        return fn(self._leaves, inputs, key), batched, compile_ms, t1
+
+    def infer_device(self, obs: Mapping[str, Any], key: Any = None) -> jax.Array:
+        """``infer(obs, key)["actions"]`` left on the device (B, n_actions, act_dim), not waited
+        for: for a caller that feeds them to a device env (the pipelined MJX runner)."""
+        out, batched, _, _ = self._dispatch(obs, key)
+        return out["actions"] if batched else out["actions"][0]
 
     def _device_inputs(self, obs: Mapping[str, Any]) -> tuple[dict[str, Any], bool]:
         """``layout.prepare`` for frames already on a device (the MJX runner's history): the same
@@ -383,7 +394,11 @@ class Policy:
         def run(_params, obs_history, key):
             return self.infer({k: obs_history[k] for k in keys}, key=key)["actions"]
 
+        def device_call(obs_history, key, continues=None):  # the pipelined runner's call (actions stay on device)
+            return self.infer_device({k: obs_history[k] for k in keys}, key=key)
+
         run.accepts_device_arrays = True  # type: ignore[attr-defined]  (the runner may keep its history on device)
+        run.device_call = device_call  # type: ignore[attr-defined]
         return run
 
     @property
@@ -551,8 +566,15 @@ class StreamingPolicy:
             raise RuntimeError("StreamingPolicy: push at least one frame before infer()")
         return self._infer(lambda new: np.stack([self._frames[i] for i in new], axis=1), extras, key)
 
-    def _infer(self, frames_of: Callable[[list[int]], Any], extras: Mapping[str, Any] | None, key: Any) -> dict:
-        """``infer`` given ``frames_of(env-step indices) -> (B, k, H, W, C)`` uint8 frames."""
+    def _infer(
+        self,
+        frames_of: Callable[[list[int]], Any],
+        extras: Mapping[str, Any] | None,
+        key: Any,
+        device_out: bool = False,
+    ) -> dict:
+        """``infer`` given ``frames_of(env-step indices) -> (B, k, H, W, C)`` uint8 frames;
+        ``device_out``: the actions are left on the device, not waited for."""
         t0 = time.perf_counter()
         pol, lay = self.policy, self.policy.layout
         window = self._window()
@@ -572,7 +594,7 @@ class StreamingPolicy:
             args = (pol._leaves, tuple(self._moments[i] for i in needed), inputs, key)
             out, _ = self._program(None, args)(*args)
         t1 = time.perf_counter()
-        actions = np.asarray(out["actions"])
+        actions = out["actions"] if device_out else np.asarray(out["actions"])
         t2 = time.perf_counter()
         for i in [i for i in self._moments if i < min(needed)]:  # indices only grow: never needed again
             del self._moments[i]
@@ -627,14 +649,23 @@ class StreamingPolicy:
                 extras["agent_pos"] = np.asarray(obs_history["agent_pos"])
             return self.infer(extras, key=key)["actions"]
 
+        def device_call(obs_history, key, continues=None):  # the pipelined runner's call
+            return self._run_device(obs_history, key, continues, device_out=True)
+
         run.accepts_device_arrays = True  # type: ignore[attr-defined]  (see _run_device)
+        run.device_call = device_call  # type: ignore[attr-defined]
         return run
 
-    def _run_device(self, obs_history: Mapping[str, Any], key: Any) -> np.ndarray:
+    def _run_device(
+        self, obs_history: Mapping[str, Any], key: Any, continues: int | None = None, device_out: bool = False
+    ) -> Any:
         """``runner_policy`` for a history that lives on a device (the MJX runner's): nothing goes
-        to the host but the actions. The continuation check (the history's older part equals the
-        last call's newer part) runs on the device; the new model frames are picked from the
-        history there. Same actions as the host path for the same history and key."""
+        to the host but the actions (none with ``device_out``: then they stay on the device). The
+        continuation check (the history's older part equals the last call's newer part) runs on
+        the device, and waits for it, unless the caller says how many env steps the history moved
+        on since the last call (``continues``; the pipelined runner does); the new model frames
+        are picked from the history there. Same actions as the host path for the same history
+        and key."""
         hist = obs_history["pixels"]
         lay, n_new = self.policy.layout, self.policy.n_action_steps
         n_obs, s, c = lay.n_obs_steps, lay.image_size, lay.channels
@@ -644,7 +675,9 @@ class StreamingPolicy:
                 f"got {_fmt_shape(hist.shape)} {hist.dtype}"
             )
         prev = self._dev_hist
-        ok = prev is not None and 0 < n_new < n_obs and prev.shape == hist.shape and bool(_continues(prev, hist, n_new))
+        ok = prev is not None and 0 < n_new < n_obs and prev.shape == hist.shape
+        if ok:  # the caller's word, else the device's (a host sync)
+            ok = continues == n_new if continues is not None else bool(_continues(prev, hist, n_new))
         if ok:
             self.t += n_new
         else:
@@ -657,4 +690,4 @@ class StreamingPolicy:
         if any(name == "agent_pos" for name, _ in lay.extras):
             extras["agent_pos"] = np.asarray(obs_history["agent_pos"])
         pick = lambda new: hist[:, np.asarray([i - base for i in new])]  # noqa: E731  (one gather, on the device)
-        return self._infer(pick, extras, key)["actions"]
+        return self._infer(pick, extras, key, device_out)["actions"]
