@@ -188,6 +188,16 @@ def test_streaming_runner_policy_equals_stateless_and_encodes_only_new_frames(se
         run(None, {"pixels": other[:, :2]}, key)
 
 
+def _shifted_histories(seed: int, calls: int = 4):
+    """(call, key, history) as the runner feeds a policy of n_obs_steps 4 / n_action_steps 2: a
+    reset history repeating the first frame, then shifted by 2 new frames per call."""
+    seq = frames((9, 3, 32, 32, 3), seed=seed)
+    hist = np.repeat(seq[0][:, None], 4, axis=1)
+    for c in range(calls):
+        yield c, jax.random.fold_in(jax.random.key(4), c), hist
+        hist = np.concatenate([hist, seq[1 + 2 * c : 3 + 2 * c].transpose(1, 0, 2, 3, 4)], axis=1)[:, -4:]
+
+
 def test_runner_policies_on_a_device_history_equal_the_host_path(setup):
     """The MJX runner may keep its history on the device (jax arrays): the stateless and the
     streaming runner policies then give the host path's actions, the streaming one still encodes
@@ -197,17 +207,13 @@ def test_runner_policies_on_a_device_history_equal_the_host_path(setup):
     sp = StreamingPolicy(pol)
     run, ref = sp.runner_policy(), pol.runner_policy()
     assert run.accepts_device_arrays and ref.accepts_device_arrays
-    seq = frames((9, 3, 32, 32, 3), seed=7)
-    hist = np.repeat(seq[0][:, None], 4, axis=1)
     encoded = []
-    for c in range(4):
-        key = jax.random.fold_in(jax.random.key(4), c)
+    for _c, key, hist in _shifted_histories(seed=7):
         want = ref(None, {"pixels": hist}, key)
         close(ref(None, {"pixels": jax.numpy.asarray(hist)}, key), want)
         close(run(None, {"pixels": jax.numpy.asarray(hist)}, key), want)
         encoded.append(sp.last_encoded)
         np.testing.assert_array_equal(sp.history(), hist)
-        hist = np.concatenate([hist, seq[1 + 2 * c : 3 + 2 * c].transpose(1, 0, 2, 3, 4)], axis=1)[:, -4:]
     assert encoded == [2, 1, 1, 1]
     key = jax.random.key(11)
     other = frames((3, 4, 32, 32, 3), seed=8)
@@ -228,11 +234,8 @@ def test_device_calls_leave_actions_on_the_device_and_trust_the_runner(setup):
     _, _, pol = setup
     sp = StreamingPolicy(pol)
     run, ref = sp.runner_policy(), pol.runner_policy()
-    seq = frames((9, 3, 32, 32, 3), seed=7)
-    hist = np.repeat(seq[0][:, None], 4, axis=1)
     encoded = []
-    for c in range(4):
-        key = jax.random.fold_in(jax.random.key(4), c)
+    for c, key, hist in _shifted_histories(seed=7):
         want = ref(None, {"pixels": hist}, key)
         got_ref = ref.device_call({"pixels": jax.numpy.asarray(hist)}, key)
         got = run.device_call({"pixels": jax.numpy.asarray(hist)}, key, None if c == 0 else 2)
@@ -240,7 +243,6 @@ def test_device_calls_leave_actions_on_the_device_and_trust_the_runner(setup):
         close(np.asarray(got_ref), want)
         close(np.asarray(got), want)
         encoded.append(sp.last_encoded)
-        hist = np.concatenate([hist, seq[1 + 2 * c : 3 + 2 * c].transpose(1, 0, 2, 3, 4)], axis=1)[:, -4:]
     assert encoded == [2, 1, 1, 1]
     key = jax.random.key(12)
     other = frames((3, 4, 32, 32, 3), seed=9)  # the runner says: not a continuation (3 steps moved on)

@@ -30,18 +30,14 @@ import numpy as np
 from jax.experimental import pallas as pl
 from jax.sharding import PartitionSpec as P
 
+from uva_jax.models.hash_prng import fmix32
+
 Array = jax.Array
 
-_M1, _M2 = 0x85EBCA6B, 0xC2B2AE35  # murmur3's 32-bit finaliser
 _GOLDEN = 0x9E3779B1
 
 
-def _fmix32(h: Array) -> Array:
-    h = h ^ jax.lax.shift_right_logical(h, jnp.uint32(16))
-    h = h * jnp.uint32(_M1)
-    h = h ^ jax.lax.shift_right_logical(h, jnp.uint32(13))
-    h = h * jnp.uint32(_M2)
-    return h ^ jax.lax.shift_right_logical(h, jnp.uint32(16))
+_fmix32 = fmix32  # murmur3's 32-bit finaliser (shared with the hash PRNG of trunk.dropout_rng=hash)
 
 
 def _row_seed(seed: Array, bh: Array) -> Array:

@@ -11,8 +11,9 @@ A key is two uint32 words. ``random_bits`` hashes each element's row-major index
 requested shape (below 2**32 elements), so a mask depends only on the key and the global shape:
 under ``jax.jit`` with sharded inputs every device computes its part of the same mask, identical on
 any mesh. ``split`` / ``fold_in`` hash the parent key with the child's index / data. The streams are
-not cryptographic; they are what the Pallas flash kernels' attention dropout already uses
-(``flash_attention._fmix32``), with the index decorrelated by an odd multiplier and a second round.
+not cryptographic. The Pallas flash kernels' attention dropout uses the same finaliser
+(``flash_attention`` imports ``fmix32`` from here); here the index is also decorrelated by an odd
+multiplier and a second round.
 """
 
 from __future__ import annotations
