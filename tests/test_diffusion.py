@@ -167,35 +167,3 @@ def test_sampling_loop_unroll_does_not_change_the_sample():
     ref = np.asarray(run(1))
     for u in (2, 3, 0):
         np.testing.assert_allclose(np.asarray(run(u)), ref, rtol=1e-5, atol=1e-5)  # XLA may fuse differently
-
-
-def test_step_noise_drawn_before_the_loop_gives_the_same_sample(monkeypatch):
-    """Each step's noise comes from its own key, split off the loop's key at once: drawn before the
-    loop (within PRECOMPUTE_NOISE_MIB) or inside it, the sample is the same, and the precomputed
-    loop's body runs no PRNG (issue 24: per-step PRNG kernels on the GPU)."""
-    d = gd.make_diffusion(1000, "10", "cosine")
-    fn = lambda x, t: jnp.concatenate([0.5 * x + 1e-3 * t[:, None], jnp.zeros_like(x)], -1)  # noqa: E731
-    noise = jax.random.normal(jax.random.key(0), (8, 3))
-
-    def sampler():  # a new function each time: JAX's trace caches would keep the first trace
-        return lambda k: gd.p_sample_loop(d, fn, noise, k, temperature=0.7)
-
-    from jax.extend.core import jaxprs_in_params
-
-    def rng_in_loop(jaxpr, inside: bool = False) -> int:  # PRNG equations inside a loop body
-        count = 0
-        for eqn in jaxpr.eqns:
-            name = eqn.primitive.name
-            count += inside and ("random" in name or "threefry" in name)
-            count += sum(rng_in_loop(sub, inside or name in ("while", "scan")) for sub in jaxprs_in_params(eqn.params))
-        return count
-
-    key = jax.random.key(1)
-    pre = np.asarray(jax.jit(sampler())(key))
-    assert rng_in_loop(jax.make_jaxpr(sampler())(key).jaxpr) == 0
-    monkeypatch.setattr(gd, "PRECOMPUTE_NOISE_MIB", 0.0)
-    per_step = np.asarray(jax.jit(sampler())(key))
-    assert rng_in_loop(jax.make_jaxpr(sampler())(key).jaxpr) > 0
-    np.testing.assert_allclose(per_step, pre, rtol=1e-5, atol=1e-5)  # XLA may fuse differently
-    other = np.asarray(jax.jit(sampler())(jax.random.key(2)))
-    assert not np.allclose(other, pre, atol=1e-3)

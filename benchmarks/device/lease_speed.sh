@@ -10,7 +10,7 @@
 #   STAGES="official_latency_b1 latency_b1 latency_b1_convfusion env50 eval50_hist eval50_cb b50_gn b50_convfusion official_train train_frames_gn"
 #   (env50 / eval50_cb: whole loops as CUDA graphs, retried with the default physics of 2026-12-24, which has no
 #   solver while loop left; run 2's try had the Newton loops)
-#   after session 25 (run 7; step noise before the sampling loop, 64 x 64 flash blocks, hash dropout, floors fixed):
+#   after session 25 (run 7; 64 x 64 flash blocks, hash dropout, the pipelined eval loop, floors fixed):
 #   STAGES="official_latency_b1 latency_b1 host_b1 official_train train_hash b50_gn eval50_prof b50_convfusion"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):

@@ -232,9 +232,6 @@ def loop_timesteps(d: Diffusion) -> np.ndarray:
     return np.asarray(d.timestep_map)[::-1].copy()
 
 
-PRECOMPUTE_NOISE_MIB = 32.0  # p_sample_loop draws every step's noise before its loop up to this size
-
-
 def p_sample_loop(
     d: Diffusion,
     model_fn: ModelFn,
@@ -279,17 +276,9 @@ def p_sample_loop(
         target = jnp.where(i > 0, noisy, known)
         return weight * target + (1.0 - weight) * x
 
-    # One key per step, split off ``key`` at once (not chained through the loop), and each step's
-    # noise drawn before the loop when all of it fits in PRECOMPUTE_NOISE_MIB: the loop body then
-    # runs no PRNG and reads no program input (on a GPU the PRNG was ~15 of the ~44 kernels of a
-    # B = 1 action step). The samples do not depend on whether the noise was drawn before.
-    subs = jax.random.split(key, n)
-    size = _static_size(noise.shape)  # None for a symbolic batch (jax.export): drawn per step
-    pre = size is not None and n * size * 4 / 2**20 <= PRECOMPUTE_NOISE_MIB
-    zs = jax.vmap(lambda k: jax.random.normal(k, noise.shape, jnp.float32))(subs) if pre else None
-
-    def body(j: int, x: Array) -> Array:
-        sub = subs[j]
+    def body(j: int, carry: tuple[Array, Array]) -> tuple[Array, Array]:
+        x, k = carry
+        k, sub = jax.random.split(k)
         i = n - 1 - j
         t = jnp.full(rows, i, jnp.int32)
         tm = jnp.asarray(d.timestep_map)[t]
@@ -299,21 +288,14 @@ def p_sample_loop(
             out = model_fn(x, tm, jax.tree_util.tree_map(lambda a: a[j], step_inputs))
         out = out.astype(jnp.float32)
         p = p_mean_variance(d, out, x, t, clip_denoised, x0_clip)
-        z = zs[j] if zs is not None else jax.random.normal(sub, x.shape, jnp.float32)
+        z = jax.random.normal(sub, x.shape, x.dtype)
         nonzero = (i != 0).astype(x.dtype)
         x = p["mean"] + nonzero * jnp.exp(0.5 * p["log_variance"]) * z * temperature
-        return replace(x, i, sub)
+        return replace(x, i, sub), k
 
     u = n if unroll == 0 else max(1, min(int(unroll), n))
-    return jax.lax.fori_loop(0, n, body, noise.astype(jnp.float32), unroll=u)
-
-
-def _static_size(shape: tuple) -> int | None:
-    """Number of elements of ``shape``, None if a dimension is symbolic."""
-    try:
-        return math.prod(int(s) for s in shape)
-    except Exception:  # noqa: BLE001 - jax.export's symbolic dimensions refuse int()
-        return None
+    x, _ = jax.lax.fori_loop(0, n, body, (noise.astype(jnp.float32), key), unroll=u)
+    return x
 
 
 def cfg_model_fn(model_fn_cond: ModelFn, model_fn_uncond: ModelFn, scale: float | Array, c: int) -> ModelFn:
