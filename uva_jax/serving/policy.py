@@ -340,7 +340,7 @@ class Policy:
         ``key``: int seed, ``jax.random.key`` or uint32 key data; None: a fresh key per call."""
         t0 = time.perf_counter()
         out, batched, compile_ms, t1 = self._dispatch(obs, key)
-        actions = np.asarray(out["actions"])
+        actions = _to_host(out["actions"])
         t2 = time.perf_counter()
         timing = {"infer_ms": (t2 - t0) * 1e3, "program_ms": (t2 - t1) * 1e3, "batch_size": int(actions.shape[0])}
         if compile_ms:
@@ -435,6 +435,17 @@ def policy_metadata(
         "compute_dtype": cfg.compute_dtype,
         "vae_dtype": cfg.vae_dtype,
     }
+
+
+def _to_host(x: jax.Array) -> np.ndarray:
+    """``np.asarray(x)`` with the device-to-host copy enqueued first (``copy_to_host_async``), so it
+    runs on the device's stream right after the program instead of as a separate transfer once the
+    host asks (a 128-byte B = 1 action copy took 0.74 ms on an H100 host; docs/RESULTS.md run 7)."""
+    try:
+        x.copy_to_host_async()
+    except (AttributeError, RuntimeError):  # not a device array / a backend without it
+        pass
+    return np.asarray(x)
 
 
 @functools.partial(jax.jit, static_argnums=2)
@@ -594,7 +605,7 @@ class StreamingPolicy:
             args = (pol._leaves, tuple(self._moments[i] for i in needed), inputs, key)
             out, _ = self._program(None, args)(*args)
         t1 = time.perf_counter()
-        actions = out["actions"] if device_out else np.asarray(out["actions"])
+        actions = out["actions"] if device_out else _to_host(out["actions"])
         t2 = time.perf_counter()
         for i in [i for i in self._moments if i < min(needed)]:  # indices only grow: never needed again
             del self._moments[i]
