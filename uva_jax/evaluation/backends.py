@@ -76,7 +76,7 @@ class MJXBackend:
     def step_chunk_device(self, actions: np.ndarray):
         """``step_chunk`` with the observations left on the device (jax arrays, (N, k, ...)); the
         rewards / done / coverage come back as numpy."""
-        self.state, obs, rew, done, cov = self._chunk(self.state, self._place(np.asarray(actions, np.float32)))
+        obs, rew, done, cov = self.step_chunk_async(actions)
         return obs, np.asarray(rew), np.asarray(done) > 0, np.asarray(cov)
 
 

@@ -167,9 +167,9 @@ def evaluate(
         hist = _device_history({k: obs[k] for k in keys}, config.n_obs_steps)
     else:
         hist = {k: np.repeat(obs[k][:, None], config.n_obs_steps, axis=1) for k in keys}
-    max_reward = np.zeros(n, np.float32)
-    success = np.zeros(n, bool)
-    steps = np.zeros(n, np.int32)
+    max_reward: np.ndarray = np.zeros(n, np.float32)
+    success: np.ndarray = np.zeros(n, bool)
+    steps: np.ndarray = np.zeros(n, np.int32)
     nv = min(config.n_video, n) if "pixels" in obs else 0
     videos: list[list[np.ndarray]] = [[obs["pixels"][i]] for i in range(nv)]
 
@@ -178,18 +178,16 @@ def evaluate(
         total=n_calls, desc=f"eval {n} episodes", unit="call", leave=False, disable=not config.progress
     )
     if on_device and config.pipelined and hasattr(policy, "device_call") and hasattr(backend, "step_chunk_async"):
-        res = _evaluate_pipelined(backend, policy.device_call, hist, keys, key, n, nv, n_calls, config, bar)
+        max_reward, success, steps, parts = _evaluate_pipelined(
+            backend, policy.device_call, hist, keys, key, n, nv, n_calls, config, bar
+        )
         bar.close()
-        max_reward, success, steps, tail = res
-        clips = [np.stack([v[0], *t]) for v, t in zip(videos, tail, strict=True)]
-        return EvalResult(seeds, max_reward, success, steps, clips)
+        return EvalResult(seeds, max_reward, success, steps, _clips(videos, parts))
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     t = 0
     for c in range(n_calls):
         k = min(config.n_action_steps, config.max_steps - t)
-        chunk = np.asarray(policy(params, hist, jax.random.fold_in(key, c)))
-        if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[1] < k or chunk.shape[2] != 2:
-            raise ValueError(f"policy returned actions of shape {chunk.shape}; expected ({n}, >={k}, 2)")
-        was_done = success.copy()
+        chunk = _checked(np.asarray(policy(params, hist, jax.random.fold_in(key, c))), n, k)
         if on_device:
             obs_seq, rew, done, _ = backend.step_chunk_device(chunk[:, :k])
             hist = _roll_history(hist, {k_: obs_seq[k_] for k_ in keys}, config.n_obs_steps)
@@ -198,25 +196,51 @@ def evaluate(
             obs_seq, rew, done, _ = backend.step_chunk(chunk[:, :k])
             for key_ in keys:
                 hist[key_] = np.concatenate([hist[key_], obs_seq[key_]], axis=1)[:, -config.n_obs_steps :]
-        max_reward = np.maximum(max_reward, rew.max(1))
-        success |= done.any(1)
-        # steps until (and including) the first success, or all k
-        first = np.where(done.any(1), done.argmax(1) + 1, k)
-        steps += np.where(was_done, 0, first).astype(np.int32)
-        for i in range(nv):
-            if not was_done[i]:
-                videos[i].extend(obs_seq["pixels"][i, : first[i]])
+        was_done = success
+        max_reward, success, steps, first = _scores(np, max_reward, success, steps, rew, done)
+        if nv:
+            parts.append((obs_seq["pixels"][:nv], was_done[:nv], first[:nv]))
         t += k
         bar.update(1)
         if success.all():
             break
     bar.close()
-    return EvalResult(seeds, max_reward, success, steps, [np.stack(v) for v in videos])
+    return EvalResult(seeds, max_reward, success, steps, _clips(videos, parts))
+
+
+def _checked(chunk: Any, n: int, k: int) -> Any:
+    if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[1] < k or chunk.shape[2] != 2:
+        raise ValueError(f"policy returned actions of shape {chunk.shape}; expected ({n}, >={k}, 2)")
+    return chunk
+
+
+def _scores(xp: Any, max_r: Any, succ: Any, steps: Any, rew: Any, done: Any) -> tuple[Any, Any, Any, Any]:
+    """One chunk's scores (``xp`` = numpy on the host, jax.numpy on the device): the max reward,
+    success at any step, and the env steps until (and including) the first success or all k of
+    the chunk for episodes not yet done; also each episode's steps in this chunk (``first``)."""
+    done = done > 0
+    first = xp.where(done.any(1), done.argmax(1) + 1, rew.shape[1]).astype(xp.int32)
+    steps = (steps + xp.where(succ, 0, first)).astype(xp.int32)
+    return xp.maximum(max_r, rew.max(1)), succ | done.any(1), steps, first
+
+
+_scores_on_device = jax.jit(functools.partial(_scores, jnp))
+
+
+def _clips(videos: list[list[np.ndarray]], parts: list[tuple[Any, Any, Any]]) -> list[np.ndarray]:
+    """The video episodes' clips: each first frame, then every chunk's frames up to its first
+    success, for episodes not done before the chunk (``parts``: (frames, was_done, first) per chunk)."""
+    for px, wd, fi in parts:
+        px, wd, fi = np.asarray(px), np.asarray(wd), np.asarray(fi)
+        for i, v in enumerate(videos):
+            if not wd[i]:
+                v.extend(px[i, : fi[i]])
+    return [np.stack(v) for v in videos]
 
 
 def _evaluate_pipelined(backend, call, hist, keys, key, n, nv, n_calls, config, bar):
-    """``evaluate``'s loop without host syncs (the module doc): (max_reward, success, steps, each
-    video episode's frames after the first)."""
+    """``evaluate``'s loop without host syncs (the module doc): (max_reward, success, steps, the
+    video episodes' frames per chunk, on the device until the end)."""
     max_r = jnp.zeros(n, jnp.float32)
     succ = jnp.zeros(n, bool)
     steps = jnp.zeros(n, jnp.int32)
@@ -225,13 +249,11 @@ def _evaluate_pipelined(backend, call, hist, keys, key, n, nv, n_calls, config, 
     t, moved = 0, None
     for c in range(n_calls):
         k = min(config.n_action_steps, config.max_steps - t)
-        chunk = call(hist, jax.random.fold_in(key, c), moved)
-        if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[1] < k or chunk.shape[2] != 2:
-            raise ValueError(f"policy returned actions of shape {chunk.shape}; expected ({n}, >={k}, 2)")
+        chunk = _checked(call(hist, jax.random.fold_in(key, c), moved), n, k)
         obs_seq, rew, done, _ = backend.step_chunk_async(chunk[:, :k])
         hist = _roll_history(hist, {k_: obs_seq[k_] for k_ in keys}, config.n_obs_steps)
         was_done = succ
-        max_r, succ, steps, first = _book(max_r, succ, steps, rew, done)
+        max_r, succ, steps, first = _scores_on_device(max_r, succ, steps, rew, done)
         if nv:
             parts.append((obs_seq["pixels"][:nv], was_done[:nv], first[:nv]))
         t, moved = t + k, k
@@ -239,23 +261,7 @@ def _evaluate_pipelined(backend, call, hist, keys, key, n, nv, n_calls, config, 
         if all_done_prev is not None and bool(all_done_prev):  # the last chunk's, read while this one runs
             break
         all_done_prev = succ.all()
-    tail: list[list[np.ndarray]] = [[] for _ in range(nv)]
-    for px, wd, fi in parts:
-        px, wd, fi = np.asarray(px), np.asarray(wd), np.asarray(fi)
-        for i in range(nv):
-            if not wd[i]:
-                tail[i].extend(px[i, : fi[i]])
-    return np.asarray(max_r), np.asarray(succ), np.asarray(steps), tail
-
-
-@jax.jit
-def _book(max_r, succ, steps, rew, done):
-    """One chunk's scores on the device, as the synchronous loop keeps them on the host."""
-    done = done > 0
-    k = rew.shape[1]
-    first = jnp.where(done.any(1), done.argmax(1) + 1, k).astype(jnp.int32)
-    steps = steps + jnp.where(succ, 0, first)
-    return jnp.maximum(max_r, rew.max(1)), succ | done.any(1), steps, first
+    return np.asarray(max_r), np.asarray(succ), np.asarray(steps), parts
 
 
 @functools.partial(jax.jit, static_argnums=1)

@@ -37,18 +37,15 @@ Array = jax.Array
 _GOLDEN = 0x9E3779B1
 
 
-_fmix32 = fmix32  # murmur3's 32-bit finaliser (shared with the hash PRNG of trunk.dropout_rng=hash)
-
-
 def _row_seed(seed: Array, bh: Array) -> Array:
     """The per-(batch row, head) stream: seed (uint32) and bh = b * heads + h (uint32)."""
-    return _fmix32(seed ^ _fmix32(bh * jnp.uint32(_GOLDEN) + jnp.uint32(0x7F4A7C15)))
+    return fmix32(seed ^ fmix32(bh * jnp.uint32(_GOLDEN) + jnp.uint32(0x7F4A7C15)))
 
 
 def _keep(row_seed: Array, rows: Array, cols: Array, n: int, threshold: int) -> Array:
     """Keep mask (..., len(rows), len(cols)) for query indices ``rows`` and key indices ``cols``."""
     x = rows.astype(jnp.uint32)[:, None] * jnp.uint32(n) + cols.astype(jnp.uint32)[None, :]
-    h = _fmix32(x ^ row_seed)
+    h = fmix32(x ^ row_seed)
     return jax.lax.shift_right_logical(h, jnp.uint32(8)).astype(jnp.int32) >= threshold
 
 
