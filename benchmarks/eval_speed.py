@@ -33,6 +33,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -118,6 +119,10 @@ class TimedBackend:
         return self.backend.shard
 
 
+def shapes_of(model: UVA) -> Any:
+    return jax.tree.map(lambda a: (a.shape, a.dtype), jax.eval_shape(model.init, jax.random.key(0)))
+
+
 def run_row(backend, runner_policy, init, seeds, rc: RunnerConfig, warm: int, profile: str | None = None) -> dict:
     runs = []
     for rep in range(1 + warm + bool(profile)):
@@ -181,11 +186,24 @@ def main(argv=None) -> int:
     )
     p.add_argument("--warm", type=int, default=2, help="warm evaluations after the cold one")
     p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=None,
+        help="rows with these model overrides k=v,k=v beside --set's (repeatable; ',' = none); the params are "
+        "shared, so overrides must keep their shapes",
+    )
     p.add_argument("--compilation-cache", default=None)
     p.add_argument(
         "--dynamics", default=phys.DEFAULT_DYNAMICS, help="PushT physics (uva_jax.envs.pusht_physics.DYNAMICS)"
     )
     p.add_argument("--solver", default=None, help="ITERATIONS,LS_ITERATIONS[,PASSES] of MJX's Newton solver")
+    p.add_argument(
+        "--env-loops",
+        default="host",
+        help="the env chunk's loops: host (XLA's default: the host reads each iteration's predicate) | graph "
+        "(CUDA graphs with the loops inside, evaluation.backends.GRAPH_LOOP_OPTIONS), comma-separated",
+    )
     p.add_argument("--profile", default=None, help="trace one more warm evaluation of the first row into DIR")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
@@ -205,7 +223,12 @@ def main(argv=None) -> int:
     norm = {"action": MinMaxNormalizer.from_min_max(np.zeros(cfg.act_dim), np.full(cfg.act_dim, 512.0))}
     seeds = list(range(DP_TEST_SEED0, DP_TEST_SEED0 + args.episodes))
     init = states_for_seeds(seeds)
-    backend = MJXBackend(make_pusht(str(exp.get("task", "pusht")), dynamics=args.dynamics))
+    env = make_pusht(str(exp.get("task", "pusht")), dynamics=args.dynamics)
+    backends = {}
+    for loops in csv(args.env_loops):
+        if loops not in ("host", "graph"):
+            raise SystemExit(f"--env-loops: unknown {loops!r} (host | graph)")
+        backends[loops] = MJXBackend(env, graph_loops=loops == "graph")
     rc = RunnerConfig(
         n_obs_steps=window["n_obs_steps"],
         n_action_steps=window.get("n_action_steps", 8),
@@ -221,43 +244,51 @@ def main(argv=None) -> int:
             head |= {"dynamics": args.dynamics, "solver": list(phys.SOLVER[args.dynamics])}
             Path(args.json).write_text(json.dumps({**head, "rows": rows}, indent=1))
 
-    for dname in csv(args.dtypes):
-        dtype = DTYPES.get(dname, dname)
-        model = UVA(dataclasses.replace(cfg, compute_dtype=dtype, vae_dtype=dtype))
-        for steps in csv(args.steps, int):
-            pol = Policy(model, params, norm, **window, num_steps=steps)
-            for kind_ in csv(args.policies):
-                if kind_ == "stateless":
-                    rp = pol.runner_policy()
-                elif kind_ == "streaming":
-                    rp = StreamingPolicy(pol).runner_policy()
-                else:
-                    raise SystemExit(f"--policies: unknown {kind_!r} (stateless | streaming)")
-                for where in csv(args.history):
-                    if where not in ("device", "host", "pipelined"):
-                        raise SystemExit(f"--history: unknown {where!r} (device | host | pipelined)")
-                    rcw = dataclasses.replace(rc, device_history=where != "host", pipelined=where == "pipelined")
-                    print(f"  {args.config} {dname} {steps} steps {kind_}, history on {where}", file=sys.stderr)
-                    prof, args.profile = args.profile, None  # the first row only
-                    r = run_row(backend, rp, init, seeds, rcw, args.warm, prof)
-                    row = {"config": args.config, "dtype": dname, "steps": steps, "policy": kind_, "history": where}
-                    rows.append({**row, **r})
-                    print(f"  {rows[-1]}", file=sys.stderr)
-                    dump()
-            del pol
+    for extra in [[kv for kv in v.split(",") if kv] for v in (args.variant or [""])]:
+        vcfg = model_config(load_config(f"{args.config_file}:{args.config}", args.set + extra))
+        if extra and shapes_of(UVA(vcfg)) != shapes_of(base):
+            raise SystemExit(f"--variant {','.join(extra)}: changes the params' shapes (they are shared)")
+        for dname in csv(args.dtypes):
+            dtype = DTYPES.get(dname, dname)
+            model = UVA(dataclasses.replace(vcfg, compute_dtype=dtype, vae_dtype=dtype))
+            for steps in csv(args.steps, int):
+                pol = Policy(model, params, norm, **window, num_steps=steps)
+                for kind_ in csv(args.policies):
+                    if kind_ == "stateless":
+                        rp = pol.runner_policy()
+                    elif kind_ == "streaming":
+                        rp = StreamingPolicy(pol).runner_policy()
+                    else:
+                        raise SystemExit(f"--policies: unknown {kind_!r} (stateless | streaming)")
+                    for where in csv(args.history):
+                        if where not in ("device", "host", "pipelined"):
+                            raise SystemExit(f"--history: unknown {where!r} (device | host | pipelined)")
+                        rcw = dataclasses.replace(rc, device_history=where != "host", pipelined=where == "pipelined")
+                        for loops, backend in backends.items():
+                            what = f"{kind_}, history on {where}, env loops on {loops}, {','.join(extra) or '-'}"
+                            print(f"  {args.config} {dname} {steps} steps {what}", file=sys.stderr)
+                            prof, args.profile = args.profile, None  # the first row only
+                            r = run_row(backend, rp, init, seeds, rcw, args.warm, prof)
+                            row = {"config": args.config, "dtype": dname, "steps": steps, "policy": kind_}
+                            row |= {"history": where, "env_loops": loops, "overrides": ",".join(extra) or "-"}
+                            rows.append({**row, **r})
+                            print(f"  {rows[-1]}", file=sys.stderr)
+                            dump()
+                del pol
 
     print(
         f"device: {device} | jax {jax.__version__} | {args.config} | {args.episodes} episodes x {args.max_steps} steps"
         f" | {args.dynamics} dynamics, solver {phys.SOLVER[args.dynamics]}"
     )
     print(
-        f"{'dtype':<6}{'steps':>6}  {'policy':<10}{'history':<8}{'cold s':>8}{'warm s':>8}{'policy s':>10}{'env s':>7}"
-        f"{'chunks s':>9}{'calls':>6}{'ms/call':>9}"
+        f"{'dtype':<6}{'steps':>6}  {'policy':<10}{'history':<10}{'env':<6}{'cold s':>8}{'warm s':>8}{'policy s':>10}"
+        f"{'env s':>7}{'chunks s':>9}{'calls':>6}{'ms/call':>9}  overrides"
     )
     for r in rows:
         print(
-            f"{r['dtype']:<6}{r['steps']:>6}  {r['policy']:<10}{r['history']:<8}{r['cold_s']:>8.2f}{r['warm_s']:>8.2f}"
-            f"{r['policy_s']:>10.2f}{r['env_s']:>7.2f}{r['chunks_s']:>9.2f}{r['calls']:>6}{r['per_call_ms']:>9.1f}"
+            f"{r['dtype']:<6}{r['steps']:>6}  {r['policy']:<10}{r['history']:<10}{r['env_loops']:<6}{r['cold_s']:>8.2f}"
+            f"{r['warm_s']:>8.2f}{r['policy_s']:>10.2f}{r['env_s']:>7.2f}{r['chunks_s']:>9.2f}{r['calls']:>6}"
+            f"{r['per_call_ms']:>9.1f}  {r['overrides']}"
         )
     dump()
     return 0

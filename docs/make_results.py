@@ -617,10 +617,17 @@ def speed_figures(folder: Path) -> dict[str, dict[str, Any]]:
             evals += [{**r, "env": env} for r in _rows(f)]
     if evals:
         best = min(evals, key=lambda r: r["warm_s"])
+        hist = best.get("history")
+        where = {"pipelined": ", history on the device, pipelined loop", None: ""}.get(hist, f", history on the {hist}")
+        # the pipelined loop never waits for the policy: its GPU time shows in the env's waits
+        split = "host-side split, asynchronous: " if hist == "pipelined" else ""
+        if best.get("env_loops", "host") != "host":
+            where += f", env loops on the {best['env_loops']}"
+        if best.get("overrides", "-") != "-":
+            where += f", {best['overrides']}"
         out["eval50_warm_s"] = {
             "value": round(float(best["warm_s"]), 2),
-            "detail": f"{best['policy']} policy ({best['dtype']}, {best['steps']} action steps"
-            f"{', history on the ' + best['history'] if 'history' in best else ''}): policy "
+            "detail": f"{best['policy']} policy ({best['dtype']}, {best['steps']} action steps{where}): {split}policy "
             f"{best['policy_s']:.2f} s + env {best['env_s']:.2f} s ({best['env']}), compile + first run "
             f"{best['cold_s']:.1f} s",
         }

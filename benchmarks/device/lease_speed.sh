@@ -12,6 +12,8 @@
 #   solver while loop left; run 2's try had the Newton loops)
 #   after session 25 (run 7; 64 x 64 flash blocks, hash dropout, the pipelined eval loop, floors fixed):
 #   STAGES="official_latency_b1 latency_b1 host_b1 official_train train_hash b50_gn eval50_prof b50_convfusion"
+#   after session 26's run 8 (the pipelined loop measured; the env chunk's loops as CUDA graphs):
+#   STAGES="eval50_loops"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
@@ -183,6 +185,12 @@ stage() {
       T=$(find /tmp/prof_eval -name perfetto_trace.json.gz | head -1)
       [ -n "$T" ] && run eval50_timeline 200 python benchmarks/kernel_profile.py "$T" --timeline 0 --idle-us 1e12 \
         --min-gap-ms 0.5 ;;
+    # session 26 (run 8's trace: the pipelined host still waits inside each env chunk, whose step and
+    # sub-step loops XLA drives from the host): the chunk compiled with the loops inside CUDA graphs
+    # (MJXBackend(graph_loops=True)), and the VAE's one-pass GroupNorm, in the pipelined eval
+    eval50_loops) run eval50_loops 420 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
+      --steps 100 --policies streaming --history pipelined --env-loops host,graph --variant , \
+      --variant model.vae.norm_one_pass=True --warm 2 --compilation-cache "$CACHE" --json "$D/eval_speed_loops.json" ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;

@@ -25,11 +25,24 @@ from uva_jax.envs import pusht_geometry as geo
 Obs = dict[str, np.ndarray]
 
 
+# XLA command buffers (CUDA graphs) that take in while loops and conditionals: the chunk's step and
+# sub-step loops then run on the GPU without the host reading each iteration's predicate, so
+# dispatching a chunk does not wait for it (the pipelined runner's host keeps ahead of the device)
+GRAPH_LOOP_OPTIONS = {
+    "xla_gpu_enable_command_buffer": "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL",
+    "xla_gpu_graph_min_graph_size": 1,
+}
+
+
 class MJXBackend:
-    def __init__(self, env: Any, shard: bool = True):
+    """``graph_loops``: on a GPU, compile the chunk with :data:`GRAPH_LOOP_OPTIONS` (else its loops
+    are driven from the host: the dispatching thread waits until the chunk's last iteration)."""
+
+    def __init__(self, env: Any, shard: bool = True, graph_loops: bool = False):
         self.env = env
         self._reset = jax.jit(jax.vmap(env.reset_to_state))
-        self._chunk = jax.jit(self._chunk_fn)
+        self.graph_loops = bool(graph_loops) and jax.default_backend() == "gpu"
+        self._chunk = jax.jit(self._chunk_fn, compiler_options=GRAPH_LOOP_OPTIONS if self.graph_loops else None)
         self.state = None
         self.shard = shard
 
