@@ -55,7 +55,7 @@ def vae(resolution: int = 256, ch: int = 128, ch_mult=(1, 1, 2, 2, 4), **kw) -> 
         attn_resolutions=(resolution // 2 ** (len(ch_mult) - 1),),
         z_channels=16,
         norm_groups=32,
-        norm_one_pass=False,
+        norm_one_pass=None,  # one-pass GroupNorm statistics on a GPU (VAEConfig.norm_one_pass)
         dropout=0.0,
         scale_factor=0.2325,
         sample_posterior=True,

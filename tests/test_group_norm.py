@@ -66,18 +66,28 @@ def test_gradients_match_and_no_reduction_reads_another_reductions_output():
 
 
 def test_the_vae_with_one_pass_norms_encodes_as_the_default():
-    """``VAEConfig.norm_one_pass``: the same parameters (tree and values) and the same moments."""
+    """``VAEConfig.norm_one_pass``: the same parameters (tree and values) and the same moments; the
+    default (None) is the exact two passes on this CPU and one pass where traced for a GPU."""
     import dataclasses
 
     from uva_jax.config import VAEConfig
+    from uva_jax.models.layers import lowering_for
     from uva_jax.models.vae import AutoencoderKL
 
     cfg = VAEConfig(resolution=32, ch=16, ch_mult=(1, 2), norm_groups=8, attn_resolutions=(16,))
-    a = AutoencoderKL(cfg, rngs=nnx.Rngs(0))
+    assert cfg.norm_one_pass is None
+    a = AutoencoderKL(dataclasses.replace(cfg, norm_one_pass=False), rngs=nnx.Rngs(0))
     b = AutoencoderKL(dataclasses.replace(cfg, norm_one_pass=True), rngs=nnx.Rngs(0))
+    auto = AutoencoderKL(cfg, rngs=nnx.Rngs(0))
     sa, sb = nnx.state(a), nnx.state(b)
-    assert jax.tree.structure(sa) == jax.tree.structure(sb)
-    assert isinstance(b.encoder.norm_out, GroupNorm) and not isinstance(a.encoder.norm_out, GroupNorm)
+    assert jax.tree.structure(sa) == jax.tree.structure(sb) == jax.tree.structure(nnx.state(auto))
     x = jax.random.uniform(jax.random.key(1), (2, 32, 32, 3), minval=-1.0, maxval=1.0)
     for ma, mb in zip(a.moments(x), b.moments(x), strict=True):
         np.testing.assert_allclose(np.asarray(mb), np.asarray(ma), atol=2e-5)
+        assert not np.array_equal(np.asarray(mb), np.asarray(ma))  # the two forms do differ in the last bits
+    for ma, mc in zip(a.moments(x), auto.moments(x), strict=True):
+        np.testing.assert_array_equal(np.asarray(mc), np.asarray(ma))
+    with lowering_for("gpu"):
+        gpu = auto.moments(x)
+    for mb, mc in zip(b.moments(x), gpu, strict=True):
+        np.testing.assert_array_equal(np.asarray(mc), np.asarray(mb))

@@ -57,7 +57,9 @@ class VAEConfig:
     attn_resolutions: tuple[int, ...] = (16,)  # encoder only; the decoder has none (official)
     z_channels: int = 16
     norm_groups: int = 32
-    norm_one_pass: bool = False  # GroupNorm statistics in one read of x (layers.GroupNorm; same values)
+    # GroupNorm statistics in one read of x (layers.GroupNorm; same values); None: where the model is
+    # traced for a GPU (faster there: issue 24 runs 7-9; slower on a CPU)
+    norm_one_pass: bool | None = None
     dropout: float = 0.0
     scale_factor: float = 0.2325
     sample_posterior: bool = True  # official: posterior.sample(), also at inference

@@ -121,11 +121,18 @@ class GroupNorm(nnx.GroupNorm):
     fusion can read in one pass (expected from the fusion rules, not yet seen in a GPU trace);
     the shift keeps the cancellation of the one-pass formula to ``(mean - s)^2 / var``, which is O(1)
     for a sample of the group, instead of ``mean^2 / var``. Computed in float32 at least, as flax
-    does; a mask, explicit reduction axes or a named axis fall back to ``nnx.GroupNorm``.
+    does; a mask, explicit reduction axes or a named axis fall back to ``nnx.GroupNorm``, and so
+    does ``one_pass=False`` (``None``: one pass where the call is traced for a GPU,
+    :func:`trace_platform`).
     """
 
+    def __init__(self, *args: Any, one_pass: bool | None = True, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.one_pass = one_pass
+
     def __call__(self, x: Array, *, mask: Array | None = None) -> Array:
-        if mask is not None or self.reduction_axes is not None or self.axis_name is not None:
+        one_pass = self.one_pass if self.one_pass is not None else trace_platform() == "gpu"
+        if not one_pass or mask is not None or self.reduction_axes is not None or self.axis_name is not None:
             return super().__call__(x, mask=mask)
         scale = self.scale[...] if self.scale else None
         bias = self.bias[...] if self.bias else None
