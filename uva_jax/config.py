@@ -58,7 +58,7 @@ class VAEConfig:
     z_channels: int = 16
     norm_groups: int = 32
     # GroupNorm statistics in one read of x (layers.GroupNorm; same values); None: where the model is
-    # traced for a GPU (faster there: issue 24 runs 7-9; slower on a CPU)
+    # traced for a GPU (faster there: issue 24 runs 7 and 8; slower on a CPU)
     norm_one_pass: bool | None = None
     dropout: float = 0.0
     scale_factor: float = 0.2325

@@ -49,8 +49,8 @@ def _norm(c: int, groups: int, *, rngs: nnx.Rngs, one_pass: bool | None = None) 
     statistics from one read of x (``layers.GroupNorm``; the same values) instead of flax's exact two
     passes; None: one pass where the model is traced for a GPU (``layers.trace_platform``). On the
     2-core CPU one pass is the slower (470 vs 309 ms for a 64 x 96² x 128 bf16 norm + SiLU,
-    ``benchmarks/head_ops.py``); on an H100 the B = 50 policy's VAE took 75.9 vs 80.3 ms and on an
-    H200 the 50-episode eval 5.17 vs 5.60 s (docs/RESULTS.md, runs 8 and 9)."""
+    ``benchmarks/head_ops.py``); on an H100 the B = 50 policy's VAE took 75.9 vs 80.3 ms and the train
+    step from frames ~4 ms less (docs/RESULTS.md, runs 7 and 8)."""
     return GroupNorm(c, num_groups=groups, epsilon=1e-6, use_fast_variance=False, one_pass=one_pass, rngs=rngs)
 
 
