@@ -213,3 +213,22 @@ def test_pipelined_runner_equals_the_synchronous_loop():
         assert seen[0] is None and set(seen[1:]) <= {3, 2}  # the first call, then the steps moved on
     assert list(results["sync"].steps) == [2, 3, 4, 6] and results["sync"].success.all()
     assert len(seen) == 3  # success at step 6 (chunk 2): chunk 3 runs while its flag is read
+
+
+def test_graph_loop_options_compile_and_keep_values():
+    """``MJXBackend(graph_loops=True)`` compiles its chunk with ``GRAPH_LOOP_OPTIONS`` only on a GPU
+    (on this CPU the flag is off); the options themselves are valid XLA options that change no value."""
+    from uva_jax.evaluation.backends import GRAPH_LOOP_OPTIONS, MJXBackend
+
+    class _Env:
+        reset_to_state = staticmethod(lambda s, g: s)
+
+    assert MJXBackend(_Env(), graph_loops=True).graph_loops is (jax.default_backend() == "gpu")
+
+    def f(x):
+        return jax.lax.fori_loop(0, 7, lambda i, c: c * 1.5 + i, x)
+
+    x = np.arange(4, dtype=np.float32)
+    np.testing.assert_array_equal(
+        np.asarray(jax.jit(f, compiler_options=GRAPH_LOOP_OPTIONS)(x)), np.asarray(jax.jit(f)(x))
+    )
