@@ -97,6 +97,7 @@ def head(clip_denoised: bool, width: int = 1024, depth: int = 6, **kw) -> mlc.Co
         x0_clip=0.0,  # official: no clip of the video x0 prediction (see DiffusionHeadConfig.x0_clip)
         sample_unroll=1,  # sampling-loop unroll factor (0 = full); samples do not depend on it
         sample_precompute_mib=512,  # adaLN modulations of all steps before the loop, up to this size
+        fused_blocks=False,  # sampling loops: each residual block as two Pallas kernels (GPUs)
     )
     d.update(kw)
     return mlc.ConfigDict(d)

@@ -14,6 +14,8 @@
 #   STAGES="official_latency_b1 latency_b1 host_b1 official_train train_hash b50_gn eval50_prof b50_convfusion"
 #   after session 26's run 8 (the pipelined loop measured; the env chunk's loops as CUDA graphs):
 #   STAGES="eval50_loops"
+#   after session 26 (runs 8-10; the fused residual-block kernels, CPU-checked only):
+#   STAGES="fused_blocks official_latency_b1 eval50_fused official_train train_hash"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
@@ -191,6 +193,16 @@ stage() {
     eval50_loops) run eval50_loops 420 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
       --steps 100 --policies streaming --history pipelined --env-loops host,graph --variant , \
       --variant model.vae.norm_one_pass=True --warm 2 --compilation-cache "$CACHE" --json "$D/eval_speed_loops.json" ;;
+    # session 26: the head's residual blocks as two Pallas kernels each (action_head.fused_blocks): XLA ran
+    # six ~2 us kernels per block per sampling step at B = 1 (run 8's trace); the kernels alone at the B = 1 and
+    # B = 50 row counts over a launch-setting grid, then the policy (B = 1, 16 / 100 steps) and the eval with them
+    fused_blocks) run fused_sweep 200 python benchmarks/fused_resblock.py --rows 16,800 --json "$D/fused_resblock.json"
+      run latency_b1_fused 200 python benchmarks/policy_latency.py --configs paper --dtypes bf16 --batches 1 \
+        --steps 16,100 --no-video --variant , --variant model.action_head.fused_blocks=True \
+        --json "$D/policy_latency_b1_fused.json" ;;
+    eval50_fused) run eval50_fused 300 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
+      --steps 100 --policies streaming --history pipelined --variant , --variant model.action_head.fused_blocks=True \
+      --warm 2 --compilation-cache "$CACHE" --json "$D/eval_speed_fused.json" ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;

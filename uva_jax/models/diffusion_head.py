@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from uva_jax.models import fused_resblock
 from uva_jax.models.layers import normal_002, xavier_linear, zero_linear, zeros
 
 Array = jax.Array
@@ -133,11 +134,28 @@ class SimpleMLPAdaLN(nnx.Module):
         sy = jax.nn.silu(te + cz)
         return jnp.dot(sy, kernel.astype(sy.dtype)) + bias.astype(sy.dtype)
 
-    def apply_modulated(self, x: Array, mods: Array) -> Array:
-        """``__call__`` given ``modulations(t, c)``: ``apply_modulated(x, modulations(t, c)) == net(x, t, c)``."""
+    def apply_modulated(self, x: Array, mods: Array, fused: bool = False) -> Array:
+        """``__call__`` given ``modulations(t, c)``: ``apply_modulated(x, modulations(t, c)) == net(x, t, c)``.
+        ``fused``: the residual blocks as ``fused_resblock.resblock`` kernels, where the shapes allow
+        (2-D rows, a multiple of 16 of them)."""
         x = self.input_proj(x.astype(mods.dtype))
         w3 = mods.shape[-1] - 2 * x.shape[-1]
         per = 3 * x.shape[-1]
-        for i, block in enumerate(self.res_blocks):
-            x = block.modulated(x, mods[..., i * per : (i + 1) * per])
+        if fused and x.ndim == 2 and mods.ndim == 2 and fused_resblock.supported(*x.shape):
+            for i, b in enumerate(self.res_blocks):
+                x = fused_resblock.resblock(
+                    x,
+                    mods,
+                    b.in_ln.scale[...],
+                    b.in_ln.bias[...],
+                    b.mlp_0.kernel[...],
+                    b.mlp_0.bias[...],
+                    b.mlp_2.kernel[...],
+                    b.mlp_2.bias[...],
+                    index=i,
+                    eps=b.in_ln.epsilon,
+                )
+        else:
+            for i, block in enumerate(self.res_blocks):
+                x = block.modulated(x, mods[..., i * per : (i + 1) * per])
         return self.final_layer.modulated(x, mods[..., w3:])

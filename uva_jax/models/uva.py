@@ -495,7 +495,7 @@ class UVA:
 
         def loop(pre: Array | None) -> Array:
             if pre is not None:  # every step's modulations, computed before the loop
-                f = lambda x, t, m: net.apply_modulated(x, m)  # noqa: E731
+                f = lambda x, t, m: net.apply_modulated(x, m, hc.fused_blocks)  # noqa: E731
             elif z_uncond is not None:  # CFG: the two branches per step
                 f = fn
             else:
@@ -507,7 +507,9 @@ class UVA:
                 if per_block_adaln():
                     f = lambda x, t, te: net.apply_y(x, te + cz)  # noqa: E731
                 else:
-                    f = lambda x, t, te: net.apply_modulated(x, net.modulations_at(te, cz, kernel, bias))  # noqa: E731
+                    f = lambda x, t, te: net.apply_modulated(  # noqa: E731
+                        x, net.modulations_at(te, cz, kernel, bias), hc.fused_blocks
+                    )
             return gd.p_sample_loop(
                 d,
                 f,

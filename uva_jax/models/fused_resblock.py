@@ -1,0 +1,158 @@
+"""MAR's adaLN residual block (``diffusion_head.ResBlock.modulated``) as two Pallas (Triton) kernels,
+for the diffusion heads' sampling loops on a GPU (``action_head.fused_blocks``).
+
+XLA runs one block of the paper action head as six kernels per sampling step: the LayerNorm and
+modulation, an add, the first matmul, the SiLU, the second matmul and the gated residual (an H100
+trace of the B = 1 policy, 2026-12-24: 44 kernels of ~2 µs per step, ~80 µs a step). Here:
+
+* ``block_in``: ``silu(modulate(LayerNorm(x), shift, scale) @ W1 + b1)``, the LayerNorm's two
+  passes and the modulation done per K chunk in front of the matmul;
+* ``block_out``: ``x + gate * (a @ W2 + b2)``.
+
+Each program owns a (``bm`` rows, ``bn`` columns) output tile and loops over the K dimension. The
+adaLN modulations come in as the whole (rows, modulation_width) array: the block specs pick the
+block's shift / scale / gate columns, so nothing is sliced or copied per step. Values are those of
+``ResBlock.modulated``: the same operations, rounded to the input dtype at the same points; only
+the matmuls' summation order differs. On other backends the kernels run in Pallas' interpreter (for
+tests; slow).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+Array = jax.Array
+
+
+def _interpret() -> bool:
+    return jax.default_backend() != "gpu"
+
+
+def _compiler_params(num_warps: int, num_stages: int) -> dict[str, Any]:
+    if _interpret():
+        return {}
+    from jax.experimental.pallas import triton as plgpu
+
+    cls = getattr(plgpu, "CompilerParams", None) or plgpu.TritonCompilerParams
+    return {"compiler_params": cls(num_warps=num_warps, num_stages=num_stages)}
+
+
+def _dot(a: Array, b: Array) -> Array:
+    return jax.lax.dot_general(a, b, (((1,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+
+
+def _in_kernel(x_ref, g_ref, beta_ref, shift_ref, scale_ref, w_ref, b_ref, o_ref, *, c, bk, eps):
+    dt = x_ref.dtype
+    bm, bn = o_ref.shape
+    nk = c // bk
+    chunk = lambda ref, j: ref[:, pl.ds(j * bk, bk)]  # noqa: E731
+
+    mean = jax.lax.fori_loop(0, nk, lambda j, s: s + chunk(x_ref, j).astype(jnp.float32).sum(1), jnp.zeros((bm,)))
+    mean = mean / c
+
+    def sq(j, s):
+        d = chunk(x_ref, j).astype(jnp.float32) - mean[:, None]
+        return s + (d * d).sum(1)
+
+    var = jax.lax.fori_loop(0, nk, sq, jnp.zeros((bm,))) / c
+    rstd = jax.lax.rsqrt(var + eps)
+
+    def mm(j, acc):
+        sl = pl.ds(j * bk, bk)
+        x = x_ref[:, sl].astype(jnp.float32)
+        # flax LayerNorm: (x - mean) * (rsqrt(var + eps) * scale) + bias in float32, then the dtype
+        y = ((x - mean[:, None]) * (rstd[:, None] * g_ref[sl].astype(jnp.float32)[None, :])) + beta_ref[sl].astype(
+            jnp.float32
+        )[None, :]
+        y = y.astype(dt)
+        h = (y * (1 + scale_ref[:, sl])).astype(dt) + shift_ref[:, sl]  # modulate, rounded as in XLA
+        return acc + _dot(h.astype(dt), w_ref[sl, :])
+
+    acc = jax.lax.fori_loop(0, nk, mm, jnp.zeros((bm, bn), jnp.float32))
+    u = acc.astype(dt) + b_ref[...][None, :]
+    o_ref[...] = jax.nn.silu(u).astype(o_ref.dtype)
+
+
+def _out_kernel(a_ref, w_ref, b_ref, gate_ref, x_ref, o_ref, *, c, bk):
+    dt = x_ref.dtype
+    bm, bn = o_ref.shape
+    acc = jax.lax.fori_loop(
+        0, c // bk, lambda j, s: s + _dot(a_ref[:, pl.ds(j * bk, bk)], w_ref[pl.ds(j * bk, bk), :]), jnp.zeros((bm, bn))
+    )
+    h = acc.astype(dt) + b_ref[...][None, :]
+    o_ref[...] = (x_ref[...] + (gate_ref[...] * h).astype(dt)).astype(o_ref.dtype)
+
+
+def row_tile(rows: int) -> int | None:
+    """The row tile for ``rows`` rows: the largest of 64, 32, 16 that divides it (None: none does;
+    Triton's matmuls need at least 16 rows)."""
+    return next((bm for bm in (64, 32, 16) if rows % bm == 0), None)
+
+
+def supported(rows: int, width: int) -> bool:
+    """Whether :func:`resblock` takes these shapes (whole row tiles, a power-of-two width >= 16)."""
+    return row_tile(rows) is not None and width >= 16 and width & (width - 1) == 0
+
+
+@functools.partial(jax.jit, static_argnames=("index", "eps", "bn", "bk", "tune"))
+def resblock(
+    x: Array,
+    mods: Array,
+    ln_scale: Array,
+    ln_bias: Array,
+    w1: Array,
+    b1: Array,
+    w2: Array,
+    b2: Array,
+    *,
+    index: int,
+    eps: float = 1e-6,
+    bn: int = 16,
+    bk: int = 128,
+    tune: tuple[int, int] = (4, 2),
+) -> Array:
+    """``ResBlock.modulated(x, mods[:, 3c*index : 3c*(index+1)])`` for ``x`` (rows, c) and ``mods``
+    (rows, modulation_width), the block's parameters given (``in_ln`` scale / bias, ``mlp_0``,
+    ``mlp_2``). Output tiles of ``row_tile(rows)`` x ``bn``, K chunks of ``bk`` (both capped at the
+    width); ``tune`` = (num_warps, num_stages) of both Triton launches."""
+    rows, c = x.shape
+    if not supported(rows, c):
+        raise ValueError(f"fused_resblock: x {x.shape}: rows must be a multiple of 16 and the width a power of 2 >= 16")
+    if mods.ndim != 2 or mods.shape[0] != rows or mods.shape[1] % c or mods.shape[1] < 3 * c * (index + 1):
+        raise ValueError(
+            f"fused_resblock: mods {mods.shape} do not hold block {index}'s 3 x {c} columns for {rows} rows"
+        )
+    bm, bn, bk = row_tile(rows), min(bn, c), min(bk, c)
+    dt = x.dtype
+    ln_scale, ln_bias, w1, b1, w2, b2 = (p.astype(dt) for p in (ln_scale, ln_bias, w1, b1, w2, b2))
+    mods = mods.astype(dt)
+    grid = (rows // bm, c // bn)
+    rows_spec = pl.BlockSpec((bm, c), lambda i, j: (i, 0))
+    mod_spec = lambda k: pl.BlockSpec((bm, c), lambda i, j: (i, 3 * index + k))  # noqa: E731
+    col_w = pl.BlockSpec((c, bn), lambda i, j: (0, j))
+    col_b = pl.BlockSpec((bn,), lambda i, j: (j,))
+    vec = pl.BlockSpec((c,), lambda i, j: (0,))
+    tile = pl.BlockSpec((bm, bn), lambda i, j: (i, j))
+    gate_tile = pl.BlockSpec((bm, bn), lambda i, j: (i, (3 * index + 2) * (c // bn) + j))
+    common = dict(grid=grid, interpret=_interpret(), **_compiler_params(*tune))
+    a = pl.pallas_call(
+        functools.partial(_in_kernel, c=c, bk=bk, eps=eps),
+        in_specs=[rows_spec, vec, vec, mod_spec(0), mod_spec(1), col_w, col_b],
+        out_specs=tile,
+        out_shape=jax.ShapeDtypeStruct((rows, c), dt),
+        name="uva_resblock_in",
+        **common,
+    )(x, ln_scale, ln_bias, mods, mods, w1, b1)
+    return pl.pallas_call(
+        functools.partial(_out_kernel, c=c, bk=bk),
+        in_specs=[rows_spec, col_w, col_b, gate_tile, tile],
+        out_specs=tile,
+        out_shape=jax.ShapeDtypeStruct((rows, c), dt),
+        name="uva_resblock_out",
+        **common,
+    )(a, w2, b2, mods, x)
