@@ -33,8 +33,9 @@ def _random_net(width: int, depth: int, dtype) -> SimpleMLPAdaLN:
 
 @pytest.mark.parametrize("rows,width", [(16, 64), (96, 32)])
 def test_kernels_give_the_blocks_values(rows, width):
-    """bf16: bit for bit (the same roundings at the same points); fp32: to the matmuls' order."""
-    for dtype, tol in ((jnp.bfloat16, 0.0), (jnp.float32, 1e-5)):
+    """bf16: to a rounding or two (2^-6 of the output's scale: XLA may or may not round inside its
+    fusions); fp32: to the matmuls' summation order."""
+    for dtype, tol in ((jnp.bfloat16, 2.0**-6), (jnp.float32, 1e-5)):
         net = _random_net(width, 2, dtype)
         x = jax.random.normal(jax.random.key(2), (rows, width)).astype(dtype)
         mods = (0.5 * jax.random.normal(jax.random.key(3), (rows, net.modulation_width))).astype(dtype)
@@ -63,10 +64,9 @@ def test_apply_modulated_fused_equals_xla_and_falls_back():
     net = _random_net(64, 3, jnp.bfloat16)
     x = jax.random.normal(jax.random.key(4), (32, 8))
     mods = (0.5 * jax.random.normal(jax.random.key(5), (32, net.modulation_width))).astype(jnp.bfloat16)
-    np.testing.assert_array_equal(
-        np.asarray(net.apply_modulated(x, mods, fused=True), np.float32),
-        np.asarray(net.apply_modulated(x, mods), np.float32),
-    )
+    fused, ref = (np.asarray(net.apply_modulated(x, mods, fused=f), np.float32) for f in (True, False))
+    np.testing.assert_allclose(fused, ref, atol=2.0**-6 * np.abs(ref).max(), rtol=0)
+    assert not np.array_equal(fused[:1], fused[1:2])  # the rows differ: not a broadcast
     assert fused_resblock.row_tile(32) == 32 and fused_resblock.row_tile(48) == 16
     assert not fused_resblock.supported(17, 64) and not fused_resblock.supported(16, 48)
     odd = net.apply_modulated(x[:17], mods[:17], fused=True)  # 17 rows: XLA's blocks
@@ -107,3 +107,26 @@ def test_fused_blocks_sample_the_same_actions(monkeypatch):
         calls.clear()
         np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
         assert np.abs(ref).max() > 1e-3
+
+
+def test_kernels_lower_to_triton_for_an_h100(monkeypatch):
+    """The kernels' Triton lowering (what a GPU compiles to PTX) on this CPU: a fake GPU info for
+    compute capability 9.0 stands in for the device. Catches operations that Pallas' Triton backend
+    cannot lower (e.g. bf16 division), which the interpreter runs happily."""
+    import types
+
+    reg = pytest.importorskip("jax._src.pallas.triton.pallas_call_registration")
+    if not hasattr(reg, "gpu_info_lib"):
+        pytest.skip("this jax's Pallas Triton lowering reads the GPU otherwise")
+    monkeypatch.setattr(
+        reg, "gpu_info_lib", types.SimpleNamespace(get_gpu_info=lambda: types.SimpleNamespace(compute_capability="9.0"))
+    )
+    monkeypatch.setattr(fused_resblock, "_interpret", lambda: False)
+    c, rows = 256, 32
+    for dt in (jnp.bfloat16, jnp.float32):
+        x = jnp.zeros((rows, c), dt)
+        mods = jnp.zeros((rows, 3 * c * 2 + 2 * c), dt)
+        v, w = jnp.zeros((c,), dt), jnp.zeros((c, c), dt)
+        fn = jax.jit(lambda x, mods, v, w: fused_resblock.resblock(x, mods, v, v, w, v, w, v, index=1))
+        text = fn.trace(x, mods, v, w).lower(lowering_platforms=("cuda",)).as_text()
+        assert text.count("triton") >= 2  # both kernels became Triton custom calls

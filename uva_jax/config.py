@@ -132,7 +132,7 @@ class DiffusionHeadConfig:
     # weights (on a GPU at B=1 the step is bound by reading weights, ~3/5 of them adaLN's).
     sample_precompute_mib: int = 512
     # Sampling loops: each residual block as two Pallas (Triton) kernels instead of XLA's six
-    # (models.fused_resblock; the same values, bit for bit in bf16 on the CPU). For GPUs: elsewhere
+    # (models.fused_resblock; the same values to bf16 rounding). For GPUs: elsewhere
     # the kernels run in Pallas' interpreter (slow). Rows that are no multiple of 16 keep XLA's path.
     fused_blocks: bool = False
 

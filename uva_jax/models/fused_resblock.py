@@ -12,9 +12,10 @@ trace of the B = 1 policy, 2026-12-24: 44 kernels of ~2 µs per step, ~80 µs a 
 Each program owns a (``bm`` rows, ``bn`` columns) output tile and loops over the K dimension. The
 adaLN modulations come in as the whole (rows, modulation_width) array: the block specs pick the
 block's shift / scale / gate columns, so nothing is sliced or copied per step. Values are those of
-``ResBlock.modulated``: the same operations, rounded to the input dtype at the same points; only
-the matmuls' summation order differs. On other backends the kernels run in Pallas' interpreter (for
-tests; slow).
+``ResBlock.modulated`` to rounding: the same operations in float32, rounded to the input dtype
+where XLA's fusions end (the matmuls' inputs and outputs, the output), as XLA does with its
+default excess precision; in bf16 within a rounding or two of XLA's values on the CPU. On other
+backends the kernels run in Pallas' interpreter (for tests; slow).
 """
 
 from __future__ import annotations
@@ -47,45 +48,47 @@ def _dot(a: Array, b: Array) -> Array:
 
 
 def _in_kernel(x_ref, g_ref, beta_ref, shift_ref, scale_ref, w_ref, b_ref, o_ref, *, c, bk, eps):
-    dt = x_ref.dtype
+    # Arithmetic in float32, rounded to the input dtype where XLA's fusions end (the matmuls' inputs
+    # and outputs, the block's output); no bf16 arithmetic for Triton to lower.
+    dt, f32 = x_ref.dtype, jnp.float32
+    r = lambda v: v.astype(dt).astype(f32)  # noqa: E731
     bm, bn = o_ref.shape
     nk = c // bk
-    chunk = lambda ref, j: ref[:, pl.ds(j * bk, bk)]  # noqa: E731
+    chunk = lambda ref, j: ref[:, pl.ds(j * bk, bk)].astype(f32)  # noqa: E731
 
-    mean = jax.lax.fori_loop(0, nk, lambda j, s: s + chunk(x_ref, j).astype(jnp.float32).sum(1), jnp.zeros((bm,)))
-    mean = mean / c
+    mean = jax.lax.fori_loop(0, nk, lambda j, s: s + chunk(x_ref, j).sum(1), jnp.zeros((bm,), f32)) / c
 
     def sq(j, s):
-        d = chunk(x_ref, j).astype(jnp.float32) - mean[:, None]
+        d = chunk(x_ref, j) - mean[:, None]
         return s + (d * d).sum(1)
 
-    var = jax.lax.fori_loop(0, nk, sq, jnp.zeros((bm,))) / c
-    rstd = jax.lax.rsqrt(var + eps)
+    rstd = jax.lax.rsqrt(jax.lax.fori_loop(0, nk, sq, jnp.zeros((bm,), f32)) / c + eps)
 
     def mm(j, acc):
         sl = pl.ds(j * bk, bk)
-        x = x_ref[:, sl].astype(jnp.float32)
-        # flax LayerNorm: (x - mean) * (rsqrt(var + eps) * scale) + bias in float32, then the dtype
-        y = ((x - mean[:, None]) * (rstd[:, None] * g_ref[sl].astype(jnp.float32)[None, :])) + beta_ref[sl].astype(
-            jnp.float32
-        )[None, :]
-        y = y.astype(dt)
-        h = (y * (1 + scale_ref[:, sl])).astype(dt) + shift_ref[:, sl]  # modulate, rounded as in XLA
+        # flax LayerNorm: (x - mean) * (rsqrt(var + eps) * scale) + bias, then the modulation
+        y = (chunk(x_ref, j) - mean[:, None]) * (rstd[:, None] * g_ref[sl].astype(f32)[None, :])
+        y = y + beta_ref[sl].astype(f32)[None, :]
+        h = y * (1.0 + chunk(scale_ref, j)) + chunk(shift_ref, j)  # modulate: x * (1 + scale) + shift
         return acc + _dot(h.astype(dt), w_ref[sl, :])
 
-    acc = jax.lax.fori_loop(0, nk, mm, jnp.zeros((bm, bn), jnp.float32))
-    u = acc.astype(dt) + b_ref[...][None, :]
-    o_ref[...] = jax.nn.silu(u).astype(o_ref.dtype)
+    acc = jax.lax.fori_loop(0, nk, mm, jnp.zeros((bm, bn), f32))
+    u = r(acc) + b_ref[...].astype(f32)[None, :]
+    o_ref[...] = (u / (1.0 + jnp.exp(-u))).astype(o_ref.dtype)  # jax.nn.silu
 
 
 def _out_kernel(a_ref, w_ref, b_ref, gate_ref, x_ref, o_ref, *, c, bk):
-    dt = x_ref.dtype
+    dt, f32 = x_ref.dtype, jnp.float32
+    r = lambda v: v.astype(dt).astype(f32)  # noqa: E731
     bm, bn = o_ref.shape
     acc = jax.lax.fori_loop(
-        0, c // bk, lambda j, s: s + _dot(a_ref[:, pl.ds(j * bk, bk)], w_ref[pl.ds(j * bk, bk), :]), jnp.zeros((bm, bn))
+        0,
+        c // bk,
+        lambda j, s: s + _dot(a_ref[:, pl.ds(j * bk, bk)], w_ref[pl.ds(j * bk, bk), :]),
+        jnp.zeros((bm, bn), f32),
     )
-    h = acc.astype(dt) + b_ref[...][None, :]
-    o_ref[...] = (x_ref[...] + (gate_ref[...] * h).astype(dt)).astype(o_ref.dtype)
+    h = r(acc) + b_ref[...].astype(f32)[None, :]
+    o_ref[...] = (x_ref[...].astype(f32) + gate_ref[...].astype(f32) * h).astype(o_ref.dtype)
 
 
 def row_tile(rows: int) -> int | None:
