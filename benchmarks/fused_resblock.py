@@ -55,8 +55,8 @@ def _loop(net: SimpleMLPAdaLN, steps: int, setting: tuple[int, int, int] | None)
                     x = b.modulated(x, mods[:, 3 * x.shape[1] * i : 3 * x.shape[1] * (i + 1)])
                 else:
                     bn, warps, stages = setting
-                    p = (b.in_ln.scale, b.in_ln.bias, b.mlp_0.kernel, b.mlp_0.bias, b.mlp_2.kernel, b.mlp_2.bias)
-                    x = fused_resblock.resblock(x, mods, *(v[...] for v in p), index=i, bn=bn, tune=(warps, stages))
+                    p = fused_resblock.block_params(b)
+                    x = fused_resblock.resblock(x, mods, *p, index=i, bn=bn, tune=(warps, stages))
             return x
 
         return jax.lax.fori_loop(0, steps, lambda _, x: blocks(x), x)

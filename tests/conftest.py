@@ -97,3 +97,20 @@ def perturb_heads(params, key, scale: float = 0.1):
             key, k = jax.random.split(key)
             visit(out[head], k)
     return out
+
+
+@pytest.fixture
+def export_for_cuda(monkeypatch):
+    """``jax.export`` for the cuda platform on this CPU with our Pallas kernels compiled (not interpreted);
+    the lowering asks for the local GPU's compute capability, so pretend an H100 (9.0)."""
+    try:  # a private hook: if a jax release moves it, skip with the reason rather than fail
+        from jax._src.pallas.triton import pallas_call_registration as reg
+
+        monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info", lambda *a, **k: type("G", (), {"compute_capability": 90}))
+    except (ImportError, AttributeError) as e:
+        pytest.skip(f"jax {jax.__version__} has no Pallas-Triton compute-capability hook to fake an H100 ({e})")
+    from uva_jax.models import pallas_launch
+
+    monkeypatch.setattr(pallas_launch, "interpret", lambda: False)
+    ok = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    return lambda fn, *args: jax.export.export(jax.jit(fn), platforms=["cuda"], disabled_checks=ok)(*args)

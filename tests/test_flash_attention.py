@@ -166,21 +166,6 @@ def test_trunk_pallas_attention_in_training():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
-@pytest.fixture
-def export_for_cuda(monkeypatch):
-    """``jax.export`` for the cuda platform on this CPU with the kernels compiled (not interpreted);
-    the lowering asks for the local GPU's compute capability, so pretend an H100 (9.0)."""
-    try:  # a private hook: if a jax release moves it, skip with the reason rather than fail
-        from jax._src.pallas.triton import pallas_call_registration as reg
-
-        monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info", lambda *a, **k: type("G", (), {"compute_capability": 90}))
-    except (ImportError, AttributeError) as e:
-        pytest.skip(f"jax {jax.__version__} has no Pallas-Triton compute-capability hook to fake an H100 ({e})")
-    monkeypatch.setattr(fa, "_interpret", lambda: False)
-    ok = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
-    return lambda fn, *args: jax.export.export(jax.jit(fn), platforms=["cuda"], disabled_checks=ok)(*args)
-
-
 @pytest.mark.filterwarnings("ignore:The Pallas Triton backend is deprecated:DeprecationWarning")
 @pytest.mark.parametrize("n", [1024, 300])
 def test_kernels_lower_to_triton_for_cuda(export_for_cuda, n):

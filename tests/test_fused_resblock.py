@@ -41,17 +41,7 @@ def test_kernels_give_the_blocks_values(rows, width):
         mods = (0.5 * jax.random.normal(jax.random.key(3), (rows, net.modulation_width))).astype(dtype)
         for i, b in enumerate(net.res_blocks):
             want = b.modulated(x, mods[:, 3 * width * i : 3 * width * (i + 1)])
-            got = fused_resblock.resblock(
-                x,
-                mods,
-                b.in_ln.scale[...],
-                b.in_ln.bias[...],
-                b.mlp_0.kernel[...],
-                b.mlp_0.bias[...],
-                b.mlp_2.kernel[...],
-                b.mlp_2.bias[...],
-                index=i,
-            )
+            got = fused_resblock.resblock(x, mods, *fused_resblock.block_params(b), index=i)
             assert got.dtype == want.dtype and got.shape == want.shape
             scale = float(np.abs(np.asarray(want, np.float32)).max())
             assert scale > 1.0  # not a trivial block
@@ -74,9 +64,7 @@ def test_apply_modulated_fused_equals_xla_and_falls_back():
         np.asarray(odd, np.float32), np.asarray(net.apply_modulated(x[:17], mods[:17]), np.float32)
     )
     with pytest.raises(ValueError, match="rows must be a multiple of 16"):
-        b = net.res_blocks[0]
-        fused_resblock.resblock(x[:17], mods[:17], b.in_ln.scale[...], b.in_ln.bias[...], b.mlp_0.kernel[...],
-                                b.mlp_0.bias[...], b.mlp_2.kernel[...], b.mlp_2.bias[...], index=0)  # fmt: skip
+        fused_resblock.resblock(x[:17], mods[:17], *fused_resblock.block_params(net.res_blocks[0]), index=0)
 
 
 def test_fused_blocks_sample_the_same_actions(monkeypatch):
@@ -109,24 +97,15 @@ def test_fused_blocks_sample_the_same_actions(monkeypatch):
         assert np.abs(ref).max() > 1e-3
 
 
-def test_kernels_lower_to_triton_for_an_h100(monkeypatch):
-    """The kernels' Triton lowering (what a GPU compiles to PTX) on this CPU: a fake GPU info for
-    compute capability 9.0 stands in for the device. Catches operations that Pallas' Triton backend
-    cannot lower (e.g. bf16 division), which the interpreter runs happily."""
-    import types
-
-    reg = pytest.importorskip("jax._src.pallas.triton.pallas_call_registration")
-    if not hasattr(reg, "gpu_info_lib"):
-        pytest.skip("this jax's Pallas Triton lowering reads the GPU otherwise")
-    monkeypatch.setattr(
-        reg, "gpu_info_lib", types.SimpleNamespace(get_gpu_info=lambda: types.SimpleNamespace(compute_capability="9.0"))
-    )
-    monkeypatch.setattr(fused_resblock, "_interpret", lambda: False)
+@pytest.mark.filterwarnings("ignore:The Pallas Triton backend is deprecated:DeprecationWarning")
+def test_kernels_lower_to_triton_for_cuda(export_for_cuda):
+    """On this CPU: both kernels lower to Triton IR for the cuda platform (``export_for_cuda`` fakes
+    an H100), in bf16 and fp32, which catches operations Pallas' Triton backend cannot lower (bf16
+    division, say) that the interpreter runs happily. Triton's PTX compile on a GPU is not covered."""
     c, rows = 256, 32
     for dt in (jnp.bfloat16, jnp.float32):
-        x = jnp.zeros((rows, c), dt)
-        mods = jnp.zeros((rows, 3 * c * 2 + 2 * c), dt)
-        v, w = jnp.zeros((c,), dt), jnp.zeros((c, c), dt)
-        fn = jax.jit(lambda x, mods, v, w: fused_resblock.resblock(x, mods, v, v, w, v, w, v, index=1))
-        text = fn.trace(x, mods, v, w).lower(lowering_platforms=("cuda",)).as_text()
-        assert text.count("triton") >= 2  # both kernels became Triton custom calls
+        x = jax.ShapeDtypeStruct((rows, c), dt)
+        mods = jax.ShapeDtypeStruct((rows, 3 * c * 2 + 2 * c), dt)
+        v, w = jax.ShapeDtypeStruct((c,), dt), jax.ShapeDtypeStruct((c, c), dt)
+        fn = lambda x, mods, v, w: fused_resblock.resblock(x, mods, v, v, w, v, w, v, index=1)  # noqa: E731
+        assert export_for_cuda(fn, x, mods, v, w).mlir_module().count("__gpu$xla.gpu.triton") == 2

@@ -143,18 +143,7 @@ class SimpleMLPAdaLN(nnx.Module):
         per = 3 * x.shape[-1]
         if fused and x.ndim == 2 and mods.ndim == 2 and fused_resblock.supported(*x.shape):
             for i, b in enumerate(self.res_blocks):
-                x = fused_resblock.resblock(
-                    x,
-                    mods,
-                    b.in_ln.scale[...],
-                    b.in_ln.bias[...],
-                    b.mlp_0.kernel[...],
-                    b.mlp_0.bias[...],
-                    b.mlp_2.kernel[...],
-                    b.mlp_2.bias[...],
-                    index=i,
-                    eps=b.in_ln.epsilon,
-                )
+                x = fused_resblock.resblock(x, mods, *fused_resblock.block_params(b), index=i, eps=b.in_ln.epsilon)
         else:
             for i, block in enumerate(self.res_blocks):
                 x = block.modulated(x, mods[..., i * per : (i + 1) * per])

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -31,6 +30,7 @@ from jax.experimental import pallas as pl
 from jax.sharding import PartitionSpec as P
 
 from uva_jax.models.hash_prng import fmix32
+from uva_jax.models.pallas_launch import launch_kwargs
 
 Array = jax.Array
 
@@ -200,19 +200,6 @@ def _dq_kernel(
 
 
 # ---- pallas_call wrappers ---------------------------------------------------------------------------
-def _interpret() -> bool:
-    return jax.default_backend() != "gpu"
-
-
-def _compiler_params(num_warps: int, num_stages: int) -> dict[str, Any]:
-    if _interpret():
-        return {}
-    from jax.experimental.pallas import triton as plgpu
-
-    cls = getattr(plgpu, "CompilerParams", None) or plgpu.TritonCompilerParams
-    return {"compiler_params": cls(num_warps=num_warps, num_stages=num_stages)}
-
-
 def _seq_spec(block: int, d: int) -> pl.BlockSpec:  # (B, N, H, d), one (block, d) tile per program
     return pl.BlockSpec((None, block, None, d), lambda i, b, h: (b, i, h, 0))
 
@@ -241,9 +228,8 @@ def _call(kernel, grid, in_specs, out_specs, out_shape, name: str, tune: tuple[i
         in_specs=in_specs,
         out_specs=out_specs,
         out_shape=out_shape,
-        interpret=_interpret(),
         name=name,
-        **_compiler_params(*tune),
+        **launch_kwargs(*tune),
     )
 
 

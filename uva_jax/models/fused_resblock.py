@@ -27,20 +27,9 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
+from uva_jax.models.pallas_launch import launch_kwargs
+
 Array = jax.Array
-
-
-def _interpret() -> bool:
-    return jax.default_backend() != "gpu"
-
-
-def _compiler_params(num_warps: int, num_stages: int) -> dict[str, Any]:
-    if _interpret():
-        return {}
-    from jax.experimental.pallas import triton as plgpu
-
-    cls = getattr(plgpu, "CompilerParams", None) or plgpu.TritonCompilerParams
-    return {"compiler_params": cls(num_warps=num_warps, num_stages=num_stages)}
 
 
 def _dot(a: Array, b: Array) -> Array:
@@ -142,7 +131,7 @@ def resblock(
     vec = pl.BlockSpec((c,), lambda i, j: (0,))
     tile = pl.BlockSpec((bm, bn), lambda i, j: (i, j))
     gate_tile = pl.BlockSpec((bm, bn), lambda i, j: (i, (3 * index + 2) * (c // bn) + j))
-    common = dict(grid=grid, interpret=_interpret(), **_compiler_params(*tune))
+    common = dict(grid=grid, **launch_kwargs(*tune))
     a = pl.pallas_call(
         functools.partial(_in_kernel, c=c, bk=bk, eps=eps),
         in_specs=[rows_spec, vec, vec, mod_spec(0), mod_spec(1), col_w, col_b],
@@ -159,3 +148,19 @@ def resblock(
         name="uva_resblock_out",
         **common,
     )(a, w2, b2, mods, x)
+
+
+def block_params(block: Any) -> tuple[Array, ...]:
+    """A ``diffusion_head.ResBlock``'s parameters in :func:`resblock`'s order (``in_ln`` scale and
+    bias, ``mlp_0`` kernel and bias, ``mlp_2`` kernel and bias)."""
+    return tuple(
+        v[...]
+        for v in (
+            block.in_ln.scale,
+            block.in_ln.bias,
+            block.mlp_0.kernel,
+            block.mlp_0.bias,
+            block.mlp_2.kernel,
+            block.mlp_2.bias,
+        )
+    )
