@@ -33,7 +33,6 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import jax
 import numpy as np
@@ -43,7 +42,7 @@ for _p in (str(ROOT), str(ROOT / "benchmarks")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
-from policy_latency import DTYPES, csv, device_label, host_init  # noqa: E402  (benchmarks/policy_latency.py)
+from policy_latency import DTYPES, csv, device_label, host_init, param_shapes  # noqa: E402  (benchmarks/policy_latency.py)
 
 from uva_jax.configs_io import load_config, model_config  # noqa: E402
 from uva_jax.data.transforms import MinMaxNormalizer  # noqa: E402
@@ -117,10 +116,6 @@ class TimedBackend:
     @property
     def shard(self):
         return self.backend.shard
-
-
-def shapes_of(model: UVA) -> Any:
-    return jax.tree.map(lambda a: (a.shape, a.dtype), jax.eval_shape(model.init, jax.random.key(0)))
 
 
 def run_row(backend, runner_policy, init, seeds, rc: RunnerConfig, warm: int, profile: str | None = None) -> dict:
@@ -246,7 +241,7 @@ def main(argv=None) -> int:
 
     for extra in [[kv for kv in v.split(",") if kv] for v in (args.variant or [""])]:
         vcfg = model_config(load_config(f"{args.config_file}:{args.config}", args.set + extra))
-        if extra and shapes_of(UVA(vcfg)) != shapes_of(base):
+        if extra and param_shapes(UVA(vcfg)) != param_shapes(base):
             raise SystemExit(f"--variant {','.join(extra)}: changes the params' shapes (they are shared)")
         for dname in csv(args.dtypes):
             dtype = DTYPES.get(dname, dname)

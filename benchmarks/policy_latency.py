@@ -78,6 +78,12 @@ def host_init(model: UVA, seed: int = 0):
     return jax.device_put(host, jax.devices()[0])
 
 
+def param_shapes(model: UVA):
+    """The (shape, dtype) tree of ``model``'s params, without initialising them (variants that keep
+    it can share one set of params)."""
+    return jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), jax.eval_shape(model.init, jax.random.key(0)))
+
+
 def device_label() -> tuple[str, str]:
     """(label, device kind) of the first local device, e.g. ("gpu NVIDIA H100 80GB HBM3", kind)."""
     dev = jax.devices()[0]
@@ -424,7 +430,7 @@ def main(argv=None) -> int:
         window = window_from_config(exp)
         n_action_steps = window.get("n_action_steps", 8)
         base = UVA(model_config(exp))
-        shapes = jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), jax.eval_shape(base.init, jax.random.key(0)))
+        shapes = param_shapes(base)
         if params is None or shapes != params_shapes:  # variants that keep the params' shapes reuse them
             t0 = time.perf_counter()
             params = None  # free the previous config's params before initialising the next
