@@ -3,7 +3,7 @@ the two Pallas kernels of ``models.fused_resblock`` (``action_head.fused_blocks`
 sizes and Triton launch settings.
 
     python benchmarks/fused_resblock.py [--rows 16,800] [--width 1024 --depth 6] [--steps 100]
-        [--sweep grid | "bn,warps,stages;..."] [--json OUT]
+        [--sweep grid | "bn,warps,stages[,bk];..."] [--json OUT]
 
 Each row times ``--steps`` applications of the head's ``depth`` blocks in one jitted ``fori_loop``
 (each step feeds the next, as the sampling loop does; on a GPU the loop body is one CUDA graph) and
@@ -30,7 +30,7 @@ from benchmarks.policy_latency import _timed  # noqa: E402
 from uva_jax.models import fused_resblock  # noqa: E402
 from uva_jax.models.diffusion_head import SimpleMLPAdaLN  # noqa: E402
 
-GRID = "16,4,2;16,2,2;16,1,2;32,4,2;32,2,2;64,4,2;64,4,3;16,4,3"
+GRID = "16,4,2,1024;16,2,2,1024;32,4,2,1024;64,4,2,1024;16,4,2,512;32,4,2,256;64,4,2,128;16,4,3,128"
 
 
 def _net(width: int, depth: int, dtype) -> SimpleMLPAdaLN:
@@ -42,7 +42,7 @@ def _net(width: int, depth: int, dtype) -> SimpleMLPAdaLN:
     return net
 
 
-def _loop(net: SimpleMLPAdaLN, steps: int, setting: tuple[int, int, int] | None):
+def _loop(net: SimpleMLPAdaLN, steps: int, setting: tuple[int, ...] | None):
     graphdef, state = nnx.split(net)
 
     @jax.jit
@@ -54,9 +54,9 @@ def _loop(net: SimpleMLPAdaLN, steps: int, setting: tuple[int, int, int] | None)
                 if setting is None:
                     x = b.modulated(x, mods[:, 3 * x.shape[1] * i : 3 * x.shape[1] * (i + 1)])
                 else:
-                    bn, warps, stages = setting
+                    bn, warps, stages, bk = (*setting, 128)[:4]
                     p = fused_resblock.block_params(b)
-                    x = fused_resblock.resblock(x, mods, *p, index=i, bn=bn, tune=(warps, stages))
+                    x = fused_resblock.resblock(x, mods, *p, index=i, bn=bn, bk=bk, tune=(warps, stages))
             return x
 
         return jax.lax.fori_loop(0, steps, lambda _, x: blocks(x), x)
@@ -72,7 +72,9 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"])
     p.add_argument("--reps", type=int, default=20)
-    p.add_argument("--sweep", default="grid", help="'bn,warps,stages' settings, ';'-separated ('grid': a built-in set)")
+    p.add_argument(
+        "--sweep", default="grid", help="'bn,warps,stages[,bk]' settings (bk: K chunk, default 128), ';'-separated"
+    )
     p.add_argument("--json", default=None)
     a = p.parse_args()
     dt = jnp.bfloat16 if a.dtype == "bf16" else jnp.float32
@@ -102,7 +104,7 @@ def main() -> int:
     print(f"{'rows':>6}  {'path':<30}{'ms/step':>9}{'x XLA':>7}{'max rel err':>13}")
     for r in rows_out:
         xla = next(q for q in rows_out if q["rows"] == r["rows"] and q["what"] == "xla")["ms_per_step"]
-        what = "xla" if r["what"] == "xla" else "fused bn,warps,stages=" + ",".join(map(str, r["setting"]))
+        what = "xla" if r["what"] == "xla" else "fused bn,warps,stages,bk=" + ",".join(map(str, r["setting"]))
         err = f"{r['max_rel_err']:.1e}" if "max_rel_err" in r else "-"
         print(f"{r['rows']:>6}  {what:<30}{r['ms_per_step']:>9.4f}{xla / r['ms_per_step']:>7.2f}{err:>13}")
     print(f"card: {label}")

@@ -56,6 +56,7 @@ def vae(resolution: int = 256, ch: int = 128, ch_mult=(1, 1, 2, 2, 4), **kw) -> 
         z_channels=16,
         norm_groups=32,
         norm_one_pass=None,  # one-pass GroupNorm statistics on a GPU (VAEConfig.norm_one_pass)
+        conv_matmul_rows=0,  # convs with outputs of <= this many rows as patch matmuls (VAEConfig)
         dropout=0.0,
         scale_factor=0.2325,
         sample_posterior=True,

@@ -60,6 +60,11 @@ class VAEConfig:
     # GroupNorm statistics in one read of x (layers.GroupNorm; same values); None: where the model is
     # traced for a GPU (faster there: issue 24 runs 7 and 8; slower on a CPU)
     norm_one_pass: bool | None = None
+    # convolutions whose output has at most this many rows (N x H x W) run as one matmul over their
+    # patches (models/patch_conv.py: inside XLA's CUDA graphs, not host-launched cuDNN calls); 0: never.
+    # At B=1 on an H100 it cuts the device span (7.54 -> 6.60 ms) but the call's wall time grows
+    # (9.93 -> 10.90 ms; docs/RESULTS.md run 12), so it is off by default.
+    conv_matmul_rows: int = 0
     dropout: float = 0.0
     scale_factor: float = 0.2325
     sample_posterior: bool = True  # official: posterior.sample(), also at inference
@@ -134,6 +139,7 @@ class DiffusionHeadConfig:
     # Sampling loops: each residual block as two Pallas (Triton) kernels instead of XLA's six
     # (models.fused_resblock; the same values to bf16 rounding). For GPUs: elsewhere
     # the kernels run in Pallas' interpreter (slow). Rows that are no multiple of 16 keep XLA's path.
+    # Slower than XLA's blocks on H100 and H200 (B=1 policy 8.01 vs 7.29 ms; docs/RESULTS.md runs 11-13).
     fused_blocks: bool = False
 
 

@@ -9,7 +9,9 @@ trace of the B = 1 policy, 2026-12-24: 44 kernels of ~2 µs per step, ~80 µs a 
   passes and the modulation done per K chunk in front of the matmul;
 * ``block_out``: ``x + gate * (a @ W2 + b2)``.
 
-Each program owns a (``bm`` rows, ``bn`` columns) output tile and loops over the K dimension. The
+Each program owns a (``bm`` rows, ``bn`` columns) output tile and reads the whole K dimension at
+once (the default, up to 1024 wide) or loops over it in ``bk`` chunks. Measured on H100 / H200 GPUs
+the kernels are slower than XLA's six (docs/RESULTS.md, runs 11-13), so the option is off. The
 adaLN modulations come in as the whole (rows, modulation_width) array: the block specs pick the
 block's shift / scale / gate columns, so nothing is sliced or copied per step. Values are those of
 ``ResBlock.modulated`` to rounding: the same operations in float32, rounded to the input dtype
@@ -45,6 +47,17 @@ def _in_kernel(x_ref, g_ref, beta_ref, shift_ref, scale_ref, w_ref, b_ref, o_ref
     nk = c // bk
     chunk = lambda ref, j: ref[:, pl.ds(j * bk, bk)].astype(f32)  # noqa: E731
 
+    if nk == 1:  # the whole row in one load: no K loop (Triton does not pipeline Pallas' loops)
+        xs = x_ref[...].astype(f32)
+        mean = xs.mean(1)
+        d = xs - mean[:, None]
+        rstd = jax.lax.rsqrt((d * d).mean(1) + eps)
+        y = d * (rstd[:, None] * g_ref[...].astype(f32)[None, :]) + beta_ref[...].astype(f32)[None, :]
+        h = y * (1.0 + scale_ref[...].astype(f32)) + shift_ref[...].astype(f32)
+        u = r(_dot(h.astype(dt), w_ref[...])) + b_ref[...].astype(f32)[None, :]
+        o_ref[...] = (u / (1.0 + jnp.exp(-u))).astype(o_ref.dtype)
+        return
+
     mean = jax.lax.fori_loop(0, nk, lambda j, s: s + chunk(x_ref, j).sum(1), jnp.zeros((bm,), f32)) / c
 
     def sq(j, s):
@@ -70,12 +83,15 @@ def _out_kernel(a_ref, w_ref, b_ref, gate_ref, x_ref, o_ref, *, c, bk):
     dt, f32 = x_ref.dtype, jnp.float32
     r = lambda v: v.astype(dt).astype(f32)  # noqa: E731
     bm, bn = o_ref.shape
-    acc = jax.lax.fori_loop(
-        0,
-        c // bk,
-        lambda j, s: s + _dot(a_ref[:, pl.ds(j * bk, bk)], w_ref[pl.ds(j * bk, bk), :]),
-        jnp.zeros((bm, bn), f32),
-    )
+    if c == bk:  # one dot over the whole K (no loop)
+        acc = _dot(a_ref[...], w_ref[...])
+    else:
+        acc = jax.lax.fori_loop(
+            0,
+            c // bk,
+            lambda j, s: s + _dot(a_ref[:, pl.ds(j * bk, bk)], w_ref[pl.ds(j * bk, bk), :]),
+            jnp.zeros((bm, bn), f32),
+        )
     h = r(acc) + b_ref[...].astype(f32)[None, :]
     o_ref[...] = (x_ref[...].astype(f32) + gate_ref[...].astype(f32) * h).astype(o_ref.dtype)
 
@@ -105,13 +121,15 @@ def resblock(
     index: int,
     eps: float = 1e-6,
     bn: int = 16,
-    bk: int = 128,
+    bk: int | None = None,
     tune: tuple[int, int] = (4, 2),
 ) -> Array:
     """``ResBlock.modulated(x, mods[:, 3c*index : 3c*(index+1)])`` for ``x`` (rows, c) and ``mods``
     (rows, modulation_width), the block's parameters given (``in_ln`` scale / bias, ``mlp_0``,
     ``mlp_2``). Output tiles of ``row_tile(rows)`` x ``bn``, K chunks of ``bk`` (both capped at the
-    width); ``tune`` = (num_warps, num_stages) of both Triton launches."""
+    width; None: the whole width up to 1024, one load and no K loop); ``tune`` = (num_warps,
+    num_stages) of both Triton launches. Slower than XLA's six kernels on H100 / H200 (RESULTS runs
+    11-13)."""
     rows, c = x.shape
     if not supported(rows, c):
         raise ValueError(f"fused_resblock: x {x.shape}: rows must be a multiple of 16 and the width a power of 2 >= 16")
@@ -119,7 +137,7 @@ def resblock(
         raise ValueError(
             f"fused_resblock: mods {mods.shape} do not hold block {index}'s 3 x {c} columns for {rows} rows"
         )
-    bm, bn, bk = row_tile(rows), min(bn, c), min(bk, c)
+    bm, bn, bk = row_tile(rows), min(bn, c), min(bk or 1024, c)
     dt = x.dtype
     ln_scale, ln_bias, w1, b1, w2, b2 = (p.astype(dt) for p in (ln_scale, ln_bias, w1, b1, w2, b2))
     mods = mods.astype(dt)

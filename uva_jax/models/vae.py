@@ -21,12 +21,17 @@ from uva_jax.models.layers import (
     torch_default_bias_init,
     torch_default_kernel_init,
 )
+from uva_jax.models.patch_conv import PatchConv
 
 Array = jax.Array
 
 
-def _conv(cin: int, cout: int, k: int, *, stride: int = 1, padding="SAME", rngs: nnx.Rngs) -> nnx.Conv:
-    return nnx.Conv(
+def _conv(
+    cin: int, cout: int, k: int, *, stride: int = 1, padding="SAME", matmul_rows: int = 0, rngs: nnx.Rngs
+) -> nnx.Conv:
+    """torch.nn.Conv2d's layout and init; outputs of at most ``matmul_rows`` rows run as one patch
+    matmul (``VAEConfig.conv_matmul_rows``, ``patch_conv.PatchConv``)."""
+    return PatchConv(
         cin,
         cout,
         kernel_size=(k, k),
@@ -34,6 +39,7 @@ def _conv(cin: int, cout: int, k: int, *, stride: int = 1, padding="SAME", rngs:
         padding=padding,
         kernel_init=torch_default_kernel_init,
         bias_init=torch_default_bias_init(cin * k * k),
+        matmul_rows=matmul_rows,
         rngs=rngs,
     )
 
@@ -55,6 +61,7 @@ def _norm(c: int, groups: int, *, rngs: nnx.Rngs, one_pass: bool | None = None) 
 
 
 Norm = Callable[..., nnx.Module]  # (channels, *, rngs) -> a group norm
+Conv = Callable[..., nnx.Conv]  # (cin, cout, k, *, stride, padding, rngs) -> a convolution
 
 
 def _norms(cfg: VAEConfig) -> Norm:
@@ -62,18 +69,23 @@ def _norms(cfg: VAEConfig) -> Norm:
     return functools.partial(_norm, groups=cfg.norm_groups, one_pass=cfg.norm_one_pass)
 
 
+def _convs(cfg: VAEConfig) -> Conv:
+    """The convolution of this VAE (cuDNN, or a patch matmul for small outputs)."""
+    return functools.partial(_conv, matmul_rows=cfg.conv_matmul_rows)
+
+
 def swish(x: Array) -> Array:
     return x * jax.nn.sigmoid(x)
 
 
 class ResnetBlock(nnx.Module):
-    def __init__(self, cin: int, cout: int, norm: Norm, drop: float, *, rngs: nnx.Rngs):
+    def __init__(self, cin: int, cout: int, norm: Norm, drop: float, *, conv: Conv = _conv, rngs: nnx.Rngs):
         self.drop = drop
         self.norm1 = norm(cin, rngs=rngs)
-        self.conv1 = _conv(cin, cout, 3, rngs=rngs)
+        self.conv1 = conv(cin, cout, 3, rngs=rngs)
         self.norm2 = norm(cout, rngs=rngs)
-        self.conv2 = _conv(cout, cout, 3, rngs=rngs)
-        self.nin_shortcut = _conv(cin, cout, 1, rngs=rngs) if cin != cout else None
+        self.conv2 = conv(cout, cout, 3, rngs=rngs)
+        self.nin_shortcut = conv(cin, cout, 1, rngs=rngs) if cin != cout else None
 
     def __call__(self, x: Array, key: Array | None = None) -> Array:
         h = self.conv1(swish(self.norm1(x)))
@@ -106,16 +118,16 @@ class AttnBlock(nnx.Module):
 class Downsample(nnx.Module):
     """Zero-pad (0,1) on bottom/right, then a VALID 3x3 stride-2 conv (official asymmetric pad)."""
 
-    def __init__(self, c: int, *, rngs: nnx.Rngs):
-        self.conv = _conv(c, c, 3, stride=2, padding=((0, 1), (0, 1)), rngs=rngs)
+    def __init__(self, c: int, *, conv: Conv = _conv, rngs: nnx.Rngs):
+        self.conv = conv(c, c, 3, stride=2, padding=((0, 1), (0, 1)), rngs=rngs)
 
     def __call__(self, x: Array) -> Array:
         return self.conv(x)
 
 
 class Upsample(nnx.Module):
-    def __init__(self, c: int, *, rngs: nnx.Rngs):
-        self.conv = _conv(c, c, 3, rngs=rngs)
+    def __init__(self, c: int, *, conv: Conv = _conv, rngs: nnx.Rngs):
+        self.conv = conv(c, c, 3, rngs=rngs)
 
     def __call__(self, x: Array) -> Array:
         x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)  # nearest x2
@@ -132,10 +144,10 @@ class Level(nnx.Module):
 
 
 class Mid(nnx.Module):
-    def __init__(self, c: int, norm: Norm, drop: float, *, rngs: nnx.Rngs):
-        self.block_1 = ResnetBlock(c, c, norm, drop, rngs=rngs)
+    def __init__(self, c: int, norm: Norm, drop: float, *, conv: Conv = _conv, rngs: nnx.Rngs):
+        self.block_1 = ResnetBlock(c, c, norm, drop, conv=conv, rngs=rngs)
         self.attn_1 = AttnBlock(c, norm, rngs=rngs)
-        self.block_2 = ResnetBlock(c, c, norm, drop, rngs=rngs)
+        self.block_2 = ResnetBlock(c, c, norm, drop, conv=conv, rngs=rngs)
 
     def __call__(self, x: Array, key: Array | None = None) -> Array:
         k1, k2 = split_or_none(key, 2)
@@ -144,8 +156,8 @@ class Mid(nnx.Module):
 
 class Encoder(nnx.Module):
     def __init__(self, cfg: VAEConfig, *, rngs: nnx.Rngs):
-        norm, ch = _norms(cfg), cfg.ch
-        self.conv_in = _conv(cfg.in_channels, ch, 3, rngs=rngs)
+        norm, conv, ch = _norms(cfg), _convs(cfg), cfg.ch
+        self.conv_in = conv(cfg.in_channels, ch, 3, rngs=rngs)
         in_mult = (1,) + tuple(cfg.ch_mult)
         res = cfg.resolution
         levels = []
@@ -155,19 +167,19 @@ class Encoder(nnx.Module):
             block_out = ch * mult
             blocks, attns = [], []
             for _ in range(cfg.num_res_blocks):
-                blocks.append(ResnetBlock(block_in, block_out, norm, cfg.dropout, rngs=rngs))
+                blocks.append(ResnetBlock(block_in, block_out, norm, cfg.dropout, conv=conv, rngs=rngs))
                 block_in = block_out
                 if res in cfg.attn_resolutions:
                     attns.append(AttnBlock(block_in, norm, rngs=rngs))
             down = None
             if i != len(cfg.ch_mult) - 1:
-                down = Downsample(block_in, rngs=rngs)
+                down = Downsample(block_in, conv=conv, rngs=rngs)
                 res //= 2
             levels.append(Level(blocks, attns, down))
         self.down = nnx.List(levels)
-        self.mid = Mid(block_in, norm, cfg.dropout, rngs=rngs)
+        self.mid = Mid(block_in, norm, cfg.dropout, conv=conv, rngs=rngs)
         self.norm_out = norm(block_in, rngs=rngs)
-        self.conv_out = _conv(block_in, 2 * cfg.z_channels, 3, rngs=rngs)
+        self.conv_out = conv(block_in, 2 * cfg.z_channels, 3, rngs=rngs)
 
     def __call__(self, x: Array, key: Array | None = None) -> Array:
         h = self.conv_in(x)
@@ -185,23 +197,23 @@ class Encoder(nnx.Module):
 
 class Decoder(nnx.Module):
     def __init__(self, cfg: VAEConfig, *, rngs: nnx.Rngs):
-        norm, ch = _norms(cfg), cfg.ch
+        norm, conv, ch = _norms(cfg), _convs(cfg), cfg.ch
         n = len(cfg.ch_mult)
         block_in = ch * cfg.ch_mult[-1]
-        self.conv_in = _conv(cfg.z_channels, block_in, 3, rngs=rngs)
-        self.mid = Mid(block_in, norm, cfg.dropout, rngs=rngs)
+        self.conv_in = conv(cfg.z_channels, block_in, 3, rngs=rngs)
+        self.mid = Mid(block_in, norm, cfg.dropout, conv=conv, rngs=rngs)
         levels: list[Level | None] = [None] * n
         for i in reversed(range(n)):
             block_out = ch * cfg.ch_mult[i]
             blocks = []
             for _ in range(cfg.num_res_blocks + 1):
-                blocks.append(ResnetBlock(block_in, block_out, norm, cfg.dropout, rngs=rngs))
+                blocks.append(ResnetBlock(block_in, block_out, norm, cfg.dropout, conv=conv, rngs=rngs))
                 block_in = block_out
-            up = Upsample(block_in, rngs=rngs) if i != 0 else None
+            up = Upsample(block_in, conv=conv, rngs=rngs) if i != 0 else None
             levels[i] = Level(blocks, [], up)
         self.up = nnx.List(levels)
         self.norm_out = norm(block_in, rngs=rngs)
-        self.conv_out = _conv(block_in, cfg.in_channels, 3, rngs=rngs)
+        self.conv_out = conv(block_in, cfg.in_channels, 3, rngs=rngs)
 
     def __call__(self, z: Array) -> Array:
         h = self.mid(self.conv_in(z))
