@@ -16,6 +16,8 @@
 #   STAGES="eval50_loops"
 #   after session 26 (runs 8-10; the fused residual-block kernels, CPU-checked only):
 #   STAGES="fused_blocks official_latency_b1 eval50_fused official_train train_hash"
+#   (session 27 ran fused_blocks official_latency_b1 eval50_fused: runs 11-13 in docs/RESULTS.md; the
+#   fused kernels and vae.conv_matmul_rows lose; benchmarks/cudnn_dropout.py probed cuDNN's dropout)
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
