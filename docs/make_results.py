@@ -548,7 +548,21 @@ def headline_summary(results: Path) -> dict[str, dict[str, Any]]:
 
 # overrides that change the official training semantics (attention-probability dropout 0.1 inside the
 # attention, dropout 0.1 on projections): rows with them are not speed-ups of the official step
-NOT_OFFICIAL_SEMANTICS = ("attn_dropout=0", "proj_dropout=0", "attention=cudnn")
+def _official_semantics(overrides: list[str] | None) -> bool:
+    """Whether a train-step row's overrides keep the official dropout: not attention="cudnn" (no
+    attention dropout; "cudnn_dropout" keeps it) and no attention / projection dropout of 0."""
+    for item in overrides or []:
+        k, _, v = item.partition("=")
+        leaf = k.rsplit(".", 1)[-1]
+        if leaf == "attention" and v == "cudnn":
+            return False
+        if leaf in ("attn_dropout", "proj_dropout"):
+            try:
+                if float(v) == 0.0:
+                    return False
+            except ValueError:
+                pass
+    return True
 
 
 def _rows(path: Path) -> list[dict[str, Any]]:
@@ -569,13 +583,12 @@ def speed_figures(folder: Path) -> dict[str, dict[str, Any]]:
             best = None
             for f in sorted(folder.glob("train_step*.json")):
                 for r in _rows(f):
-                    ov = ",".join(r.get("overrides") or [])
                     if (
                         r.get("config") == "paper"
                         and r.get("inputs") == inputs
                         and int(r.get("batch", 0)) == 32
                         and "step_ms" in r
-                        and not any(x in ov for x in NOT_OFFICIAL_SEMANTICS)
+                        and _official_semantics(r.get("overrides"))
                         and (best is None or r["step_ms"] < best["step_ms"])
                     ):
                         best = r

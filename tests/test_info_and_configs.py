@@ -273,6 +273,33 @@ def test_attention_kernel_choice():
         uva_config_from_dict({"trunk": {"attention": "flash"}})
 
 
+def test_cudnn_dropout_attention_choice_seeds_and_remat():
+    """trunk.attention=cudnn_dropout: cuDNN's dropout kernel only where a GPU trains with attention
+    dropout in half precision (else as "auto"; off GPU XLA's keyed dropout); every attention layer
+    of the trunk its own static seed (cuDNN calls with one seed share a mask); no remat."""
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from uva_jax.config import uva_config_from_dict
+    from uva_jax.models.layers import Attention, attention_kernel, lowering_for
+    from uva_jax.models.trunk import Trunk
+
+    with lowering_for("gpu"):
+        assert attention_kernel("cudnn_dropout", jnp.bfloat16, True) == "cudnn_dropout"
+        assert attention_kernel("cudnn_dropout", jnp.bfloat16, False) == "cudnn"  # eval: as "auto"
+        assert attention_kernel("cudnn_dropout", jnp.float32, True) == "xla_dropout"
+    with lowering_for("cpu"):
+        assert attention_kernel("cudnn_dropout", jnp.bfloat16, True) == "xla_dropout"
+    cfg = uva_config_from_dict(
+        {"trunk": {"attention": "cudnn_dropout", "width": 32, "encoder_depth": 2, "decoder_depth": 3, "num_heads": 2}}
+    )
+    trunk = Trunk(cfg, rngs=nnx.Rngs(0))
+    seeds = [m.seed for _, m in nnx.iter_graph(trunk) if isinstance(m, Attention)]
+    assert len(seeds) == 5 and len(set(seeds)) == 5
+    with pytest.raises(ValueError, match="remat"):
+        uva_config_from_dict({"trunk": {"attention": "cudnn_dropout", "remat": True}})
+
+
 def test_dropout_rng_option():
     """trunk.dropout_rng=rbg / hash: training forward draws other (but deterministic) dropout masks;
     eval (no key) is unchanged; an unknown value is a clear config error."""

@@ -203,14 +203,20 @@ def test_speed_summary_ratios_from_the_same_run_and_later_runs_replace(tmp_path)
         "a",
         "2026-01-01",
         600.0,
-        [tr("latents", 300.0), tr("latents", 100.0, ["model.trunk.attn_dropout=0.0"]), tr("frames", 400.0)],
+        [
+            tr("latents", 300.0),
+            tr("latents", 100.0, ["model.trunk.attn_dropout=0.0"]),
+            tr("latents", 120.0, ["model.trunk.attention=cudnn"]),  # no attention dropout: not counted
+            tr("frames", 400.0),
+            tr("frames", 300.0, ["model.trunk.attention=cudnn_dropout", "model.trunk.attn_dropout=0.1"]),
+        ],
         {16: 90.0, 100: 400.0},
         [pol(16, 9.0), pol(100, 20.0), pol(16, 1.0, b=56), pol(16, 0.5, ov="x=1")],
         [{**ev, "warm_s": 4.0}, {**ev, "warm_s": 6.0}],
     )
     s = mr.speed_summary(tmp_path)
-    assert s["train_step_speedup_latents"]["value"] == 2.0  # the attn_dropout=0 row is not counted
-    assert s["train_step_speedup_frames"]["value"] == 1.5
+    assert s["train_step_speedup_latents"]["value"] == 2.0  # the attn_dropout=0 and cudnn rows are not counted
+    assert s["train_step_speedup_frames"]["value"] == 2.0  # cudnn_dropout keeps the dropout: it counts
     assert s["policy_speedup_16"]["value"] == 10.0 and s["policy_speedup_100"]["value"] == 20.0
     assert s["eval50_warm_s"]["value"] == 4.0
     assert {s[k]["card"] for k in s} == {"H100"} and s["eval50_warm_s"]["command"] == "cmd a"

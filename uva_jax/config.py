@@ -99,8 +99,11 @@ class TrunkConfig:
     # docs/FIDELITY.md); "pallas" = training with attention dropout runs our Pallas flash kernels
     # with the dropout inside (official semantics; uva_jax.models.flash_attention; masks from a
     # counter hash, identical on any mesh), the rest as "auto" (off GPU the kernels run through
-    # Pallas' interpreter: slow, for tests); "xla" = always XLA. Off GPU, and in fp32, "auto" and
-    # "cudnn" run on XLA.
+    # Pallas' interpreter: slow, for tests); "cudnn_dropout" = training with attention dropout runs
+    # cuDNN's flash kernel with cuDNN's own dropout (a static seed per layer; the masks do not follow
+    # the JAX key, so a resumed run draws other masks; data-parallel shards share a pattern; not with
+    # remat; docs/FIDELITY.md), the rest as "auto"; "xla" = always XLA. Off GPU, and in fp32, "auto",
+    # "cudnn" and "cudnn_dropout" run on XLA (cudnn_dropout: XLA's keyed dropout).
     attention: str = "auto"
     # PRNG behind the blocks' dropout masks: "threefry" (JAX's default; identical on any mesh) or
     # "rbg" (XLA's RngBitGenerator, Philox on GPUs: far fewer integer ops per random bit, a speed
@@ -290,8 +293,13 @@ class UVAConfig:
             bad = [m for m in self.modes if m in ("video", "forward_dynamics", "policy_planner")]
             if bad:
                 err("modes", f"{bad} need a video head but predict_video=False")
-        if self.trunk.attention not in ("auto", "cudnn", "pallas", "xla"):
-            err("trunk.attention", f"unsupported {self.trunk.attention!r} (auto | cudnn | pallas | xla)")
+        if self.trunk.attention not in ("auto", "cudnn", "cudnn_dropout", "pallas", "xla"):
+            kinds = "auto | cudnn | cudnn_dropout | pallas | xla"
+            err("trunk.attention", f"unsupported {self.trunk.attention!r} ({kinds})")
+        if self.trunk.attention == "cudnn_dropout" and self.trunk.remat:
+            # the rematerialised forward would be another cuDNN execution: another mask than the
+            # forward's, so the gradient would not be the forward's
+            err("trunk.attention", "cudnn_dropout cannot run with trunk.remat (cuDNN redraws the mask on recompute)")
         for name, h in (("video_head", self.video_head), ("action_head", self.action_head)):
             if h.x0_clip < 0:
                 err(f"{name}.x0_clip", f"must be >= 0 (0 = off), got {h.x0_clip}")

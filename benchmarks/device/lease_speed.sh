@@ -18,6 +18,8 @@
 #   STAGES="fused_blocks official_latency_b1 eval50_fused official_train train_hash"
 #   (session 27 ran fused_blocks official_latency_b1 eval50_fused: runs 11-13 in docs/RESULTS.md; the
 #   fused kernels and vae.conv_matmul_rows lose; benchmarks/cudnn_dropout.py probed cuDNN's dropout)
+#   after session 27 (trunk.attention=cudnn_dropout, CPU-checked only), the next lease:
+#   STAGES="official_train train_cudnn_dropout official_latency_b1 latency_b1"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
@@ -205,6 +207,15 @@ stage() {
     eval50_fused) run eval50_fused 300 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
       --steps 100 --policies streaming --history pipelined --variant , --variant model.action_head.fused_blocks=True \
       --warm 2 --compilation-cache "$CACHE" --json "$D/eval_speed_fused.json" ;;
+    # session 27: cuDNN's flash attention with its own dropout (trunk.attention=cudnn_dropout, a static seed per
+    # layer; probed by benchmarks/cudnn_dropout.py on an H200: 1.16x our Pallas per layer) beside Pallas, hash masks
+    # in both, from the latent cache and from frames; then the probe again on this card
+    train_cudnn_dropout) run train_cudnn_dropout 600 python benchmarks/train_step.py --configs paper --batch 32 \
+      --dtypes bfloat16 --inputs latents,frames --dispatch masked \
+      --variant model.trunk.attention=pallas,model.trunk.dropout_rng=hash \
+      --variant model.trunk.attention=cudnn_dropout,model.trunk.dropout_rng=hash \
+      --json "$D/train_step_cudnn_dropout.json"
+      run cudnn_dropout_probe 120 python benchmarks/cudnn_dropout.py --json "$D/cudnn_dropout.json" ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;

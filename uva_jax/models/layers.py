@@ -179,12 +179,16 @@ def lowering_for(platform: str) -> Iterator[None]:
 
 def attention_kernel(mode: str, dtype: Any, dropping: bool) -> str:
     """Which kernel an attention call runs, decided at trace time: "pallas" (our flash kernels,
-    dropout inside), "cudnn" (JAX's cuDNN flash kernel, no dropout), "xla_dropout" (XLA with the
-    probability dropout, rematerialised) or "xla"."""
+    dropout inside), "cudnn_dropout" (cuDNN's flash kernel with its own dropout), "cudnn" (JAX's
+    cuDNN flash kernel, no dropout), "xla_dropout" (XLA with the probability dropout,
+    rematerialised) or "xla"."""
     if mode == "pallas" and dropping:
         return "pallas"
     flash_ok = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
-    if mode != "xla" and not (mode == "auto" and dropping) and flash_ok and trace_platform() == "gpu":
+    on_gpu = flash_ok and trace_platform() == "gpu"
+    if mode == "cudnn_dropout" and dropping and on_gpu:
+        return "cudnn_dropout"
+    if mode != "xla" and not (mode in ("auto", "cudnn_dropout") and dropping) and on_gpu:
         return "cudnn"
     return "xla_dropout" if dropping else "xla"
 
@@ -192,6 +196,22 @@ def attention_kernel(mode: str, dtype: Any, dropping: bool) -> str:
 def use_flash_attention(mode: str, dtype: Any, dropping: bool) -> bool:
     """Whether an attention call runs JAX's cuDNN flash kernel (decided at trace time)."""
     return attention_kernel(mode, dtype, dropping) == "cudnn"
+
+
+def cudnn_dropout_attention(q: Array, k: Array, v: Array, *, rate: float, seed: int) -> Array:
+    """cuDNN's fused flash attention with its probability dropout, (B, N, H, d) layout (GPUs, half
+    precision; ``trunk.attention=cudnn_dropout``). cuDNN draws the mask from ``seed`` (static) and
+    an offset that moves on every execution: calls with one seed in one program share a mask, so
+    each attention layer needs its own seed (RESULTS, "Probe: cuDNN's flash attention with its own
+    dropout"). The masks do not follow the JAX key."""
+    try:
+        from jax._src.cudnn.fused_attention_stablehlo import dot_product_attention
+    except ImportError as e:  # a private module: name what is missing
+        msg = f"trunk.attention=cudnn_dropout needs jax's cuDNN fused attention (jax {jax.__version__}): {e}"
+        raise RuntimeError(msg) from e
+    return dot_product_attention(
+        q, k, v, scale=1.0 / math.sqrt(q.shape[-1]), dropout_rate=rate, seed=int(seed), qkv_layout="BTNH"
+    )
 
 
 def _dropout_attention(q: Array, k: Array, v: Array, key: Array, *, rate: float) -> Array:
@@ -213,12 +233,14 @@ class Attention(nnx.Module):
         proj_drop: float,
         *,
         attention: str = "xla",
+        seed: int = 0,
         rngs: nnx.Rngs,
     ):
         self.num_heads = num_heads
         self.attn_drop = attn_drop
         self.proj_drop = proj_drop
-        self.attention = attention  # auto | cudnn | pallas | xla (see TrunkConfig.attention)
+        self.attention = attention  # auto | cudnn | cudnn_dropout | pallas | xla (see TrunkConfig.attention)
+        self.seed = int(seed)  # cuDNN's static dropout seed (attention="cudnn_dropout"): one per layer
         self.qkv = xavier_linear(dim, 3 * dim, rngs=rngs)
         self.proj = xavier_linear(dim, dim, rngs=rngs)
 
@@ -235,6 +257,9 @@ class Attention(nnx.Module):
             from uva_jax.models.flash_attention import flash_attention
 
             out = flash_attention(q, k, v, k_attn, rate=self.attn_drop)
+        elif kernel == "cudnn_dropout":
+            # cuDNN's flash kernel with its own dropout (this layer's static seed; not keyed)
+            out = cudnn_dropout_attention(q, k, v, rate=self.attn_drop, seed=self.seed)
         elif kernel == "cudnn":
             # cuDNN fused (flash) attention; with attention="cudnn" in training the
             # attention-probability dropout is not applied (JAX's cuDNN kernel has no keyed dropout)
@@ -277,10 +302,11 @@ class Block(nnx.Module):
         attn_drop: float,
         proj_drop: float,
         attention: str = "xla",
+        attn_seed: int = 0,
         rngs: nnx.Rngs,
     ):
         self.norm1 = nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, rngs=rngs)
-        self.attn = Attention(dim, num_heads, attn_drop, proj_drop, attention=attention, rngs=rngs)
+        self.attn = Attention(dim, num_heads, attn_drop, proj_drop, attention=attention, seed=attn_seed, rngs=rngs)
         self.norm2 = nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, rngs=rngs)
         self.mlp = Mlp(dim, int(dim * mlp_ratio), proj_drop, rngs=rngs)
 

@@ -87,7 +87,7 @@ class Trunk(nnx.Module):
         self.diffusion_spatial_embed = param((1, s, d))
 
         ln = lambda: nnx.LayerNorm(d, epsilon=t.ln_eps, use_fast_variance=False, rngs=rngs)  # noqa: E731
-        block = lambda: Block(  # noqa: E731
+        block = lambda i: Block(  # noqa: E731
             d,
             t.num_heads,
             t.mlp_ratio,
@@ -95,13 +95,14 @@ class Trunk(nnx.Module):
             attn_drop=t.attn_dropout,
             proj_drop=t.proj_dropout,
             attention=t.attention,
+            attn_seed=i,  # a distinct cuDNN dropout seed per layer (attention="cudnn_dropout")
             rngs=rngs,
         )
         self.z_proj_ln = ln()
-        self.encoder_blocks = nnx.List([block() for _ in range(t.encoder_depth)])
+        self.encoder_blocks = nnx.List([block(i) for i in range(t.encoder_depth)])
         self.encoder_norm = ln()
         self.decoder_embed = xavier_linear(d, d, rngs=rngs)
-        self.decoder_blocks = nnx.List([block() for _ in range(t.decoder_depth)])
+        self.decoder_blocks = nnx.List([block(t.encoder_depth + i) for i in range(t.decoder_depth)])
         self.decoder_norm = ln()
 
     # ---- helpers ------------------------------------------------------------------------------
