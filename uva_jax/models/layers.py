@@ -110,6 +110,24 @@ def _gelu_bwd(x: Array, g: Array) -> tuple[Array]:
 gelu_exact.defvjp(_gelu_fwd, _gelu_bwd)
 
 
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def sum_and_sum_of_squares(d: Array, axes: tuple[int, ...]) -> tuple[Array, Array]:
+    """``(sum(d), sum(d * d))`` over ``axes`` as ONE variadic reduction: one kernel and one read of
+    ``d`` on a GPU. XLA did not merge two sibling ``jnp.sum`` reductions there: the VAE's 256²
+    GroupNorms ran as two ~0.7 ms reads each in an H100 train-step trace (docs/RESULTS.md, run 8).
+    Differentiable (custom JVP: the sums' own rule). XLA:CPU adds a variadic reduction's elements
+    in order (at 65,536 elements ~100x the error of its own ``jnp.sum``), so ``GroupNorm`` uses
+    this only where it is traced for a GPU."""
+    z = jnp.zeros((), d.dtype)
+    return jax.lax.reduce((d, d * d), (z, z), lambda a, b: (a[0] + b[0], a[1] + b[1]), tuple(axes))
+
+
+@sum_and_sum_of_squares.defjvp
+def _sum_and_sum_of_squares_jvp(axes, primals, tangents):
+    (d,), (t,) = primals, tangents
+    return sum_and_sum_of_squares(d, axes), (jnp.sum(t, axes), jnp.sum(2.0 * d * t, axes))
+
+
 class GroupNorm(nnx.GroupNorm):
     """``nnx.GroupNorm`` (same parameters, same output dtype) whose statistics take one read of ``x``.
 
@@ -145,8 +163,13 @@ class GroupNorm(nnx.GroupNorm):
         first = (slice(None), *(slice(0, 1) for _ in range(g.ndim - 3)), slice(None), slice(0, 1))
         shift = jax.lax.stop_gradient(g[first])
         d = g - shift
-        m1 = jnp.mean(d, axes, keepdims=True)
-        m2 = jnp.mean(d * d, axes, keepdims=True)
+        if trace_platform() == "gpu":
+            s1, s2 = sum_and_sum_of_squares(d, axes)
+        else:  # XLA:CPU sums a variadic reduction in order (~100x the error of its own sums at 64k)
+            s1, s2 = jnp.sum(d, axes), jnp.sum(d * d, axes)
+        n = math.prod(d.shape[a] for a in axes)
+        kept = [1 if a in axes else d.shape[a] for a in range(d.ndim)]
+        m1, m2 = (v.reshape(kept) / n for v in (s1, s2))
         mul = jax.lax.rsqrt(jnp.maximum(m2 - m1 * m1, 0.0) + self.epsilon)
         y = ((d - m1) * mul).reshape(x.shape)
         if scale is not None:
