@@ -18,7 +18,8 @@
 #   STAGES="fused_blocks official_latency_b1 eval50_fused official_train train_hash"
 #   (session 27 ran fused_blocks official_latency_b1 eval50_fused: runs 11-13 in docs/RESULTS.md; the
 #   fused kernels and vae.conv_matmul_rows lose; benchmarks/cudnn_dropout.py probed cuDNN's dropout)
-#   after session 27 (trunk.attention=cudnn_dropout, CPU-checked only), the next lease:
+#   after session 27 (trunk.attention=cudnn_dropout; the GPU GroupNorm's two sums as one variadic reduction, whose
+#   frames-row profile should show one reduction per norm where run 8's showed two; both CPU-checked only):
 #   STAGES="official_train train_cudnn_dropout official_latency_b1 latency_b1"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
@@ -214,7 +215,7 @@ stage() {
       --dtypes bfloat16 --inputs latents,frames --dispatch masked \
       --variant model.trunk.attention=pallas,model.trunk.dropout_rng=hash \
       --variant model.trunk.attention=cudnn_dropout,model.trunk.dropout_rng=hash \
-      --json "$D/train_step_cudnn_dropout.json"
+      --profile /tmp/prof_train_cd --json "$D/train_step_cudnn_dropout.json"
       run cudnn_dropout_probe 120 python benchmarks/cudnn_dropout.py --json "$D/cudnn_dropout.json" ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
