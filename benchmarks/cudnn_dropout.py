@@ -35,17 +35,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.flash_attention import add_shape_args  # noqa: E402
 from benchmarks.policy_latency import _timed  # noqa: E402
 from uva_jax.models import flash_attention as fa  # noqa: E402
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--seq", type=int, default=1024)
-    p.add_argument("--heads", type=int, default=12)
-    p.add_argument("--dim", type=int, default=64)
-    p.add_argument("--rate", type=float, default=0.1)
+    add_shape_args(p)
     p.add_argument("--reps", type=int, default=10)
     p.add_argument("--json", default=None)
     a = p.parse_args()

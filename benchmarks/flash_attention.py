@@ -27,13 +27,18 @@ from uva_jax.models import flash_attention as fa  # noqa: E402
 from uva_jax.models.layers import _dropout_attention  # noqa: E402
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_shape_args(p: argparse.ArgumentParser) -> None:
+    """The trunk's training attention shape and dropout rate (shared with ``cudnn_dropout.py``)."""
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--seq", type=int, default=1024)
     p.add_argument("--heads", type=int, default=12)
     p.add_argument("--dim", type=int, default=64)
     p.add_argument("--rate", type=float, default=0.1)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_shape_args(p)
     p.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"])
     p.add_argument("--reps", type=int, default=10)
     p.add_argument("--blocks", default="64,64", help="block_q,block_k of the kernels")
