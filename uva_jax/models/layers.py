@@ -135,10 +135,11 @@ class GroupNorm(nnx.GroupNorm):
     then ``mean((x - mean)^2)``: on a GPU two passes over the activation, which at the VAE's 256²
     levels are memory-bound (issue 24, run 6). Here both sums are over ``d = x - s`` with ``s`` one
     element of each group (a shift, held constant in the gradient): ``mean = s + E[d]``, ``var =
-    E[d^2] - E[d]^2``. The two sums are siblings over the same input, which XLA's GPU multi-output
-    fusion can read in one pass (expected from the fusion rules, not yet seen in a GPU trace);
-    the shift keeps the cancellation of the one-pass formula to ``(mean - s)^2 / var``, which is O(1)
-    for a sample of the group, instead of ``mean^2 / var``. Computed in float32 at least, as flax
+    E[d^2] - E[d]^2``. Traced for a GPU the two sums are one variadic reduction
+    (:func:`sum_and_sum_of_squares`: one read of x; as two sibling sums XLA read it twice, run 8's
+    trace), elsewhere two sums (XLA:CPU's variadic reduce is less exact); the shift keeps the
+    cancellation of the one-pass formula to ``(mean - s)^2 / var``, which is O(1) for a sample of
+    the group, instead of ``mean^2 / var``. Computed in float32 at least, as flax
     does; a mask, explicit reduction axes or a named axis fall back to ``nnx.GroupNorm``, and so
     does ``one_pass=False`` (``None``: one pass where the call is traced for a GPU,
     :func:`trace_platform`).
@@ -149,7 +150,8 @@ class GroupNorm(nnx.GroupNorm):
         self.one_pass = one_pass
 
     def __call__(self, x: Array, *, mask: Array | None = None) -> Array:
-        one_pass = self.one_pass if self.one_pass is not None else trace_platform() == "gpu"
+        gpu = trace_platform() == "gpu"
+        one_pass = self.one_pass if self.one_pass is not None else gpu
         if not one_pass or mask is not None or self.reduction_axes is not None or self.axis_name is not None:
             return super().__call__(x, mask=mask)
         scale = self.scale[...] if self.scale else None
@@ -163,7 +165,7 @@ class GroupNorm(nnx.GroupNorm):
         first = (slice(None), *(slice(0, 1) for _ in range(g.ndim - 3)), slice(None), slice(0, 1))
         shift = jax.lax.stop_gradient(g[first])
         d = g - shift
-        if trace_platform() == "gpu":
+        if gpu:
             s1, s2 = sum_and_sum_of_squares(d, axes)
         else:  # XLA:CPU sums a variadic reduction in order (~100x the error of its own sums at 64k)
             s1, s2 = jnp.sum(d, axes), jnp.sum(d * d, axes)

@@ -36,6 +36,15 @@ def conv_pads(
     return [(p, p) if isinstance(p, int) else tuple(p) for p in padding]
 
 
+def conv_out_hw(shape: tuple[int, ...], kernel: tuple[int, int], strides: tuple[int, int], padding) -> tuple[int, int]:
+    """(H_out, W_out) of the convolution of an NHWC ``shape``."""
+    (plo, phi), (qlo, qhi) = conv_pads(shape, kernel, strides, padding)
+    return (
+        (shape[1] + plo + phi - kernel[0]) // strides[0] + 1,
+        (shape[2] + qlo + qhi - kernel[1]) // strides[1] + 1,
+    )
+
+
 def patch_matmul_conv(x: Array, kernel: Array, bias: Array | None, strides: tuple[int, int], padding) -> Array:
     """``lax.conv_general_dilated`` (NHWC x HWIO, no dilation or groups) + bias, as one matmul over
     the k x k patches of ``x``."""
@@ -45,8 +54,7 @@ def patch_matmul_conv(x: Array, kernel: Array, bias: Array | None, strides: tupl
     (plo, phi), (qlo, qhi) = conv_pads(x.shape, (kh, kw), strides, padding)
     xp = jnp.pad(x, ((0, 0), (plo, phi), (qlo, qhi), (0, 0)))
     sh, sw = strides
-    ho = (xp.shape[1] - kh) // sh + 1
-    wo = (xp.shape[2] - kw) // sw + 1
+    ho, wo = conv_out_hw(x.shape, (kh, kw), strides, padding)
     views = [
         xp[:, dy : dy + sh * (ho - 1) + 1 : sh, dx : dx + sw * (wo - 1) + 1 : sw, :]
         for dy in range(kh)
@@ -86,8 +94,5 @@ class PatchConv(nnx.Conv):
         plain = all(_ones(d) for d in (self.input_dilation, self.kernel_dilation))
         if not plain or self.feature_group_count != 1 or self.padding in ("CIRCULAR", "REFLECT", "CAUSAL"):
             return False
-        (plo, phi), (qlo, qhi) = conv_pads(x.shape, self.kernel_size, self._strides(), self.padding)
-        sh, sw = self._strides()
-        ho = (x.shape[1] + plo + phi - self.kernel_size[0]) // sh + 1
-        wo = (x.shape[2] + qlo + qhi - self.kernel_size[1]) // sw + 1
+        ho, wo = conv_out_hw(x.shape, self.kernel_size, self._strides(), self.padding)
         return x.shape[0] * ho * wo <= self.matmul_rows
