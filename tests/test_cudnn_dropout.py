@@ -74,3 +74,19 @@ def test_each_layer_has_its_own_seed_and_the_backward_reuses_it(cudnn_for_cuda):
     assert len(fwd) == len(blocks) and len({s for s, _ in fwd}) == len(blocks)  # one seed per layer
     assert sorted(bwd) == sorted(fwd)  # the backward pass draws each layer's forward mask
     assert {r for _, r in fwd} == {0.1}
+
+
+def test_a_cudnn_dropout_step_compiles_without_cudnn_command_buffers():
+    """XLA aborts recording cuDNN's dropout graph into a CUDA graph (run 14): the training step for
+    cudnn_dropout on a GPU gets command buffers without cuDNN; every other case keeps XLA's defaults,
+    and XLA accepts the option (it validates the enum names)."""
+    from uva_jax.models.layers import CUDNN_DROPOUT_COMPILER_OPTIONS, train_compiler_options
+
+    with lowering_for("gpu"):
+        opts = train_compiler_options("cudnn_dropout")
+        assert train_compiler_options("pallas") is None and train_compiler_options(None) is None
+    assert opts == CUDNN_DROPOUT_COMPILER_OPTIONS
+    assert "CUDNN" not in opts["xla_gpu_enable_command_buffer"].split(",")
+    assert train_compiler_options("cudnn_dropout") is None  # this CPU: nothing to work around
+    f = jax.jit(lambda x: 2 * x, compiler_options=opts)
+    assert float(f(jnp.ones(())).item()) == 2.0

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from uva_jax.models.layers import GroupNorm, lowering_for
+from uva_jax.models.layers import GroupNorm
 
 
 def _pair(c, groups, seed=0):
@@ -51,31 +51,18 @@ def test_gradients_match_and_no_reduction_reads_another_reductions_output():
     ga = jax.grad(lambda v: jnp.sum(ref(v) * w))(x)
     gb = jax.grad(lambda v: jnp.sum(ours(v) * w))(x)
     np.testing.assert_allclose(np.asarray(gb), np.asarray(ga), atol=1e-4)
-    with lowering_for("gpu"):  # the variadic reduction's custom JVP gives the same gradient
-        gg = jax.grad(lambda v: jnp.sum(ours(v) * w))(x)
-    np.testing.assert_allclose(np.asarray(gg), np.asarray(ga), atol=1e-4)
-    # one pass: both statistics are reductions of x alone, none of a mean's output; traced for a
-    # GPU they are ONE variadic reduction (one read of x there), elsewhere two sums
-    for platform, want in (("cpu", 2), ("gpu", 1)):
-        with lowering_for(platform):
-            jaxpr = jax.make_jaxpr(ours.__call__)(x).jaxpr
-        _assert_one_pass(jaxpr, want)
-
-
-def _assert_one_pass(jaxpr, want: int) -> None:
+    # one pass: both statistics are reductions of x alone (siblings XLA fuses), none of a mean's output
+    jaxpr = jax.make_jaxpr(ours.__call__)(x).jaxpr
     tainted, reductions = set(), 0
-    eqns = [e for eq in jaxpr.eqns for e in (eq.params["call_jaxpr"].jaxpr.eqns if "call_jaxpr" in eq.params else [eq])]
-    for eq in eqns:
+    for eq in jaxpr.eqns:
         ins = {v for v in eq.invars if not hasattr(v, "val")}  # Vars, not Literals
-        if eq.primitive.name in ("reduce", "reduce_sum"):
+        if eq.primitive.name == "reduce_sum":
             reductions += 1
-            assert eq.primitive.name == ("reduce" if want == 1 else "reduce_sum")
-            assert len(eq.outvars) == 3 - want  # variadic: sum and sum of squares together
             assert not ins & tainted, "a reduction reads another reduction's output (two passes)"
             tainted |= set(eq.outvars)
         elif ins & tainted:
             tainted |= set(eq.outvars)
-    assert reductions == want
+    assert reductions == 2
 
 
 def test_the_vae_with_one_pass_norms_encodes_as_the_default():
@@ -101,8 +88,6 @@ def test_the_vae_with_one_pass_norms_encodes_as_the_default():
     for ma, mc in zip(a.moments(x), auto.moments(x), strict=True):
         np.testing.assert_array_equal(np.asarray(mc), np.asarray(ma))
     with lowering_for("gpu"):
-        gpu, one = auto.moments(x), b.moments(x)
-    for mb, mc in zip(one, gpu, strict=True):
+        gpu = auto.moments(x)
+    for mb, mc in zip(b.moments(x), gpu, strict=True):
         np.testing.assert_array_equal(np.asarray(mc), np.asarray(mb))
-    for ma, mc in zip(a.moments(x), gpu, strict=True):  # the GPU form (one variadic reduction) too
-        np.testing.assert_allclose(np.asarray(mc), np.asarray(ma), atol=2e-5)

@@ -110,34 +110,15 @@ def _gelu_bwd(x: Array, g: Array) -> tuple[Array]:
 gelu_exact.defvjp(_gelu_fwd, _gelu_bwd)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
-def sum_and_sum_of_squares(d: Array, axes: tuple[int, ...]) -> tuple[Array, Array]:
-    """``(sum(d), sum(d * d))`` over ``axes`` as ONE variadic reduction: one kernel and one read of
-    ``d`` on a GPU. XLA did not merge two sibling ``jnp.sum`` reductions there: the VAE's 256²
-    GroupNorms ran as two ~0.7 ms reads each in an H100 train-step trace (docs/RESULTS.md, run 8).
-    Differentiable (custom JVP: the sums' own rule). XLA:CPU adds a variadic reduction's elements
-    in order (at 65,536 elements ~100x the error of its own ``jnp.sum``), so ``GroupNorm`` uses
-    this only where it is traced for a GPU."""
-    z = jnp.zeros((), d.dtype)
-    return jax.lax.reduce((d, d * d), (z, z), lambda a, b: (a[0] + b[0], a[1] + b[1]), tuple(axes))
-
-
-@sum_and_sum_of_squares.defjvp
-def _sum_and_sum_of_squares_jvp(axes, primals, tangents):
-    (d,), (t,) = primals, tangents
-    return sum_and_sum_of_squares(d, axes), (jnp.sum(t, axes), jnp.sum(2.0 * d * t, axes))
-
-
 class GroupNorm(nnx.GroupNorm):
-    """``nnx.GroupNorm`` (same parameters, same output dtype) whose statistics take one read of ``x``.
+    """``nnx.GroupNorm`` (same parameters, same output dtype) whose statistics are two independent sums (one pass).
 
     Flax's exact variance (``use_fast_variance=False``) is two dependent reductions, the mean and
     then ``mean((x - mean)^2)``: on a GPU two passes over the activation, which at the VAE's 256²
     levels are memory-bound (issue 24, run 6). Here both sums are over ``d = x - s`` with ``s`` one
     element of each group (a shift, held constant in the gradient): ``mean = s + E[d]``, ``var =
-    E[d^2] - E[d]^2``. Traced for a GPU the two sums are one variadic reduction
-    (:func:`sum_and_sum_of_squares`: one read of x; as two sibling sums XLA read it twice, run 8's
-    trace), elsewhere two sums (XLA:CPU's variadic reduce is less exact); the shift keeps the
+    E[d^2] - E[d]^2``, two sibling sums (one variadic reduction ran ~5x slower on an H100, run
+    14 in docs/RESULTS.md, and is less exact on XLA:CPU); the shift keeps the
     cancellation of the one-pass formula to ``(mean - s)^2 / var``, which is O(1) for a sample of
     the group, instead of ``mean^2 / var``. Computed in float32 at least, as flax
     does; a mask, explicit reduction axes or a named axis fall back to ``nnx.GroupNorm``, and so
@@ -150,8 +131,7 @@ class GroupNorm(nnx.GroupNorm):
         self.one_pass = one_pass
 
     def __call__(self, x: Array, *, mask: Array | None = None) -> Array:
-        gpu = trace_platform() == "gpu"
-        one_pass = self.one_pass if self.one_pass is not None else gpu
+        one_pass = self.one_pass if self.one_pass is not None else trace_platform() == "gpu"
         if not one_pass or mask is not None or self.reduction_axes is not None or self.axis_name is not None:
             return super().__call__(x, mask=mask)
         scale = self.scale[...] if self.scale else None
@@ -165,10 +145,9 @@ class GroupNorm(nnx.GroupNorm):
         first = (slice(None), *(slice(0, 1) for _ in range(g.ndim - 3)), slice(None), slice(0, 1))
         shift = jax.lax.stop_gradient(g[first])
         d = g - shift
-        if gpu:
-            s1, s2 = sum_and_sum_of_squares(d, axes)
-        else:  # XLA:CPU sums a variadic reduction in order (~100x the error of its own sums at 64k)
-            s1, s2 = jnp.sum(d, axes), jnp.sum(d * d, axes)
+        # two sibling sums, not one variadic reduce: XLA:GPU emits a variadic reduce as a slow loop
+        # (7.1 ms vs 2 x ~0.7 ms for a 256^2 norm on an H100, docs/RESULTS.md run 14)
+        s1, s2 = jnp.sum(d, axes), jnp.sum(d * d, axes)
         n = math.prod(d.shape[a] for a in axes)
         kept = [1 if a in axes else d.shape[a] for a in range(d.ndim)]
         m1, m2 = (v.reshape(kept) / n for v in (s1, s2))
@@ -237,6 +216,22 @@ def cudnn_dropout_attention(q: Array, k: Array, v: Array, *, rate: float, seed: 
     return dot_product_attention(
         q, k, v, scale=1.0 / math.sqrt(q.shape[-1]), dropout_rate=rate, seed=int(seed), qkv_layout="BTNH"
     )
+
+
+# XLA (jax 0.11.2, H100) aborts recording a cuDNN attention graph with dropout into a command buffer
+# (CUDA graph): "cuda_dnn.cc Check failed: local_device_ordinal.has_value()" in
+# CudnnGraph::PackOperands (docs/RESULTS.md, run 14). A step with trunk.attention=cudnn_dropout is
+# compiled with these options: command buffers without cuDNN thunks (the rest as XLA's default).
+CUDNN_DROPOUT_COMPILER_OPTIONS = {"xla_gpu_enable_command_buffer": "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL"}
+
+
+def train_compiler_options(attention: str | None) -> dict[str, str] | None:
+    """XLA compiler options for a jitted training step whose trunk runs ``attention``
+    (``TrunkConfig.attention``): :data:`CUDNN_DROPOUT_COMPILER_OPTIONS` for ``cudnn_dropout`` on a
+    GPU, else None (the defaults)."""
+    if attention == "cudnn_dropout" and trace_platform() == "gpu":
+        return dict(CUDNN_DROPOUT_COMPILER_OPTIONS)
+    return None
 
 
 def _dropout_attention(q: Array, k: Array, v: Array, key: Array, *, rate: float) -> Array:

@@ -24,6 +24,7 @@ import numpy as np
 
 from uva_jax.config import TASK_MODES
 from uva_jax.configs_io import model_config, resolve_paths
+from uva_jax.models import layers
 from uva_jax.models.registry import build_model
 from uva_jax.training import diagnostics, init_from, inputs, sharding
 from uva_jax.training.metrics import MetricWriter, model_flops, peak_flops, step_flops
@@ -92,11 +93,13 @@ class Setup:
             lr_fn=lr_schedule(self.optim),
             batch_constraint=micro,
         )
+        attention = getattr(getattr(self.model_cfg, "trunk", None), "attention", None)
         self.jit_step = jax.jit(
             self.step_fn,
             in_shardings=(self.state_sharding, self.batch_sharding),
             out_shardings=(self.state_sharding, self.repl),
             donate_argnums=(0,),
+            compiler_options=layers.train_compiler_options(attention),
         )
 
     def abstract_state(self) -> TrainState:
