@@ -21,6 +21,9 @@
 #   after session 27 (trunk.attention=cudnn_dropout; the GPU GroupNorm's two sums as one variadic reduction, whose
 #   frames-row profile should show one reduction per norm where run 8's showed two; both CPU-checked only):
 #   STAGES="official_train train_cudnn_dropout official_latency_b1 latency_b1"
+#   (run 14, session 28: the variadic GroupNorm reduction was 5x slower, reverted; the cuDNN dropout step aborted
+#   recording into a CUDA graph, now compiled without cuDNN command buffers), then:
+#   STAGES="official_train train_cudnn_dropout official_latency_b1 latency_b1 eval50"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
@@ -215,8 +218,8 @@ stage() {
       --dtypes bfloat16 --inputs latents,frames --dispatch masked \
       --variant model.trunk.attention=pallas,model.trunk.dropout_rng=hash \
       --variant model.trunk.attention=cudnn_dropout,model.trunk.dropout_rng=hash \
-      --profile /tmp/prof_train_cd --json "$D/train_step_cudnn_dropout.json"
-      run cudnn_dropout_probe 120 python benchmarks/cudnn_dropout.py --json "$D/cudnn_dropout.json" ;;
+      --profile /tmp/prof_train_cd --json "$D/train_step_cudnn_dropout.json" ;;
+    cudnn_probe) run cudnn_dropout_probe 120 python benchmarks/cudnn_dropout.py --json "$D/cudnn_dropout.json" ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;
