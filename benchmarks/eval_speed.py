@@ -174,10 +174,10 @@ def main(argv=None) -> int:
     p.add_argument("--policies", default="stateless,streaming")
     p.add_argument(
         "--history",
-        default="device",
-        help="where the runner keeps the observation history: device (jax arrays), host (numpy), pipelined (on the"
-        " device, and no host sync inside the loop: RunnerConfig.pipelined; its policy / chunk seconds are the"
-        " host's dispatch time only), comma-separated",
+        default="pipelined",
+        help="where the runner keeps the observation history: pipelined (the runner's default: on the device, and"
+        " no host sync inside the loop, RunnerConfig.pipelined; its policy / chunk seconds are the host's dispatch"
+        " time only), device (jax arrays, a host sync per call), host (numpy), comma-separated",
     )
     p.add_argument("--warm", type=int, default=2, help="warm evaluations after the cold one")
     p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
