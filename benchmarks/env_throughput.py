@@ -3,6 +3,7 @@ to gym-pusht 0.1.8's single-env CPU figure measured in the same run.
 
     python benchmarks/env_throughput.py [--sizes 1,256,4096,16384] [--steps 30] [--no-pixels]
       [--gym-steps 300] [--devices 1,8] [--dynamics quasistatic,pymunk] [--solver 1,2] [--walls plane]
+      [--substep-unroll 1,5,10]
 
 ``--devices`` splits the envs over that many local devices (a 1-D ``env`` mesh; the sharded MJX
 evaluation of the runner does the same): one row per (devices, envs), with the scaling efficiency
@@ -27,9 +28,9 @@ from uva_jax.envs.pusht import PushTConfig, PushTEnv
 
 
 def mjx_rate(
-    n: int, steps: int, pixels: bool, devices: int = 1, dynamics: str = phys.DEFAULT_DYNAMICS
+    n: int, steps: int, pixels: bool, devices: int = 1, dynamics: str = phys.DEFAULT_DYNAMICS, unroll: int = 1
 ) -> tuple[float, float]:
-    env = PushTEnv(PushTConfig(pixels=pixels, dynamics=dynamics))
+    env = PushTEnv(PushTConfig(pixels=pixels, dynamics=dynamics, substep_unroll=unroll))
     devs = jax.local_devices()[:devices]
     if len(devs) < devices:
         raise SystemExit(f"--devices {devices}: only {len(devs)} local devices")
@@ -117,6 +118,11 @@ def main() -> None:
         help="I,L[,P]: MJX Newton iterations, ls_iterations, passes (default: pusht_physics.SOLVER)",
     )
     p.add_argument("--walls", default=None, help=f"wall geometry {phys.WALL_KINDS} (default: pusht_physics.WALLS)")
+    p.add_argument(
+        "--substep-unroll",
+        default="1",
+        help="comma list of PushTConfig.substep_unroll values (physics sub-steps per loop iteration, 10 = no loop)",
+    )
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     args = p.parse_args()
     dyns = [x for x in args.dynamics.split(",") if x]
@@ -145,24 +151,27 @@ def main() -> None:
             print("gym-pusht not installed: skipping its baseline")
     print("solver (iterations, ls_iterations, passes): " + ", ".join(f"{d} {phys.SOLVER[d]}" for d in dyns))
     print("walls: " + ", ".join(f"{d} {phys.WALLS[d]}" for d in dyns))
-    hdr = f"{'dynamics':<12}{'devices':>7} {'envs':>7} {'env-steps/s':>14}"
+    hdr = f"{'dynamics':<12}{'unroll':>6} {'devices':>7} {'envs':>7} {'env-steps/s':>14}"
     print(hdr + f" {'x gym-pusht':>12} {'efficiency':>10} {'compile s':>10}")
     if gym:
-        print(f"{'gym-pusht':<12}{'-':>7} {'gym':>7} {gym:>14,.0f} {1.0:>12.1f} {'-':>10} {'-':>10}")
-    for dyn in dyns:
+        print(f"{'gym-pusht':<12}{'-':>6} {'-':>7} {'gym':>7} {gym:>14,.0f} {1.0:>12.1f} {'-':>10} {'-':>10}")
+    for dyn, unroll in [(dy, int(u)) for dy in dyns for u in args.substep_unroll.split(",")]:
         one: dict[int, float] = {}  # envs per device -> 1-device rate
         for d in [int(s) for s in args.devices.split(",")]:
             for n in [int(s) for s in args.sizes.split(",")]:
                 if n % d:
                     continue
-                rate, comp = mjx_rate(n, args.steps, not args.no_pixels, d, dyn)
+                rate, comp = mjx_rate(n, args.steps, not args.no_pixels, d, dyn, unroll)
                 if d == 1:
                     one[n] = rate
                 ratio = f"{rate / gym:.1f}" if gym else "-"
                 base = one.get(n // d)
                 eff = f"{rate / (d * base):.2f}" if base else "-"
-                print(f"{dyn:<12}{d:>7} {n:>7} {rate:>14,.0f} {ratio:>12} {eff:>10} {comp:>10.1f}", flush=True)
+                print(
+                    f"{dyn:<12}{unroll:>6} {d:>7} {n:>7} {rate:>14,.0f} {ratio:>12} {eff:>10} {comp:>10.1f}", flush=True
+                )
                 rows.append({"dynamics": dyn, "devices": d, "envs": n, "env_steps_per_s": rate, "compile_s": comp})
+                rows[-1]["substep_unroll"] = unroll
                 rows[-1]["x_gym_pusht"] = rate / gym if gym else None
                 dump()
 

@@ -52,6 +52,9 @@ class PushTConfig:
     # quasistatic (the T at rest before every sub-step) | pymunk (Chipmunk's sub-step order, the T's
     # velocity carried across sub-steps and env steps; see pusht_physics)
     dynamics: str = phys.DEFAULT_DYNAMICS
+    # physics sub-steps per loop iteration (a divisor of 10; 10 = the loop unrolled): same values,
+    # fewer host-driven loop iterations on a GPU (pusht_physics.physics_step)
+    substep_unroll: int = 1
 
 
 class PushTEnv(Env):
@@ -89,7 +92,12 @@ class PushTEnv(Env):
     def step(self, state: State, action: Array) -> State:
         ps: PushTPhysics = state.pipeline_state
         data, p, v = phys.physics_step(
-            ps.data, ps.agent_pos, ps.agent_vel, jnp.asarray(action, jnp.float32), self.config.dynamics
+            ps.data,
+            ps.agent_pos,
+            ps.agent_vel,
+            jnp.asarray(action, jnp.float32),
+            self.config.dynamics,
+            unroll=self.config.substep_unroll,
         )
         ps = ps.replace(data=data, agent_pos=p, agent_vel=v)
         block = phys.block_pose_px(data)

@@ -260,14 +260,23 @@ def settle(data: mjx.Data, dynamics: str = DEFAULT_DYNAMICS) -> mjx.Data:
 
 
 def physics_step(
-    data: mjx.Data, agent_pos: Array, agent_vel: Array, target: Array, dynamics: str = DEFAULT_DYNAMICS
+    data: mjx.Data,
+    agent_pos: Array,
+    agent_vel: Array,
+    target: Array,
+    dynamics: str = DEFAULT_DYNAMICS,
+    unroll: int = 1,
 ) -> tuple[mjx.Data, Array, Array]:
     """One 10 Hz env step = 10 sub-steps of the benchmark's PD-driven kinematic agent.
 
     Positions in px, velocities in px/s, ``target`` the absolute action in px. Returns the new
     physics data (T pose in ``qpos[2:5]``, metres/radians; its carried velocity in ``qvel[2:5]``
-    for ``"pymunk"``) and the agent's position/velocity."""
+    for ``"pymunk"``) and the agent's position/velocity. ``unroll``: sub-steps per iteration of the
+    sub-step loop (``PushTConfig.substep_unroll``; 10 = no loop). The same operations in the same
+    order: on a GPU, fewer loop iterations for the host to drive and fusions across sub-steps."""
     _check(dynamics)
+    if not 1 <= unroll <= geo.SUBSTEPS or geo.SUBSTEPS % unroll:
+        raise ValueError(f"PushT substep_unroll: expected a divisor of {geo.SUBSTEPS}, got {unroll}")
     _, mx = pusht_model(dynamics)
 
     def sub_pymunk(_, carry):
@@ -291,7 +300,7 @@ def physics_step(
         return d.replace(qpos=d.qpos.at[0:2].set(p * PX)), p, v
 
     sub = sub_pymunk if dynamics == "pymunk" else sub_quasistatic
-    return jax.lax.fori_loop(0, geo.SUBSTEPS, sub, (data, agent_pos, agent_vel))
+    return jax.lax.fori_loop(0, geo.SUBSTEPS, sub, (data, agent_pos, agent_vel), unroll=unroll)
 
 
 def block_pose_px(data: mjx.Data) -> Array:

@@ -36,10 +36,13 @@ GRAPH_LOOP_OPTIONS = {
 
 class MJXBackend:
     """``graph_loops``: on a GPU, compile the chunk with :data:`GRAPH_LOOP_OPTIONS` (else its loops
-    are driven from the host: the dispatching thread waits until the chunk's last iteration)."""
+    are driven from the host: the dispatching thread waits until the chunk's last iteration).
+    ``step_unroll``: env steps per iteration of the chunk's loop (``True``: no loop); the same
+    values. With ``PushTConfig.substep_unroll`` it sets how many loop iterations a chunk has."""
 
-    def __init__(self, env: Any, shard: bool = True, graph_loops: bool = False):
+    def __init__(self, env: Any, shard: bool = True, graph_loops: bool = False, step_unroll: int | bool = 1):
         self.env = env
+        self.step_unroll = step_unroll
         self._reset = jax.jit(jax.vmap(env.reset_to_state))
         self.graph_loops = bool(graph_loops) and jax.default_backend() == "gpu"
         self._chunk = jax.jit(self._chunk_fn, compiler_options=GRAPH_LOOP_OPTIONS if self.graph_loops else None)
@@ -54,7 +57,7 @@ class MJXBackend:
             nxt = jax.tree_util.tree_map(keep, nxt, st)
             return nxt, (nxt.obs, nxt.reward, nxt.done, nxt.info["coverage"])
 
-        state, (obs, rew, done, cov) = jax.lax.scan(one, state, jnp.swapaxes(actions, 0, 1))
+        state, (obs, rew, done, cov) = jax.lax.scan(one, state, jnp.swapaxes(actions, 0, 1), unroll=self.step_unroll)
         sw = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731
         return state, jax.tree_util.tree_map(sw, obs), sw(rew), sw(done), sw(cov)
 
