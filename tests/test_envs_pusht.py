@@ -127,3 +127,27 @@ def test_expert_in_mjx_and_replayed_in_gym_pusht():
     assert r.success.sum() >= 3, r.max_coverage
     rp = replay_in_gym_pusht(states, r.actions, r.steps)
     assert rp["success"].sum() >= 3, rp["max_coverage"]
+
+
+def test_unrolled_substeps_give_the_loops_values_and_bad_unrolls_are_refused():
+    """``PushTConfig.substep_unroll``: the sub-step loop unrolled 2x steps the T and the agent as the
+    loop does (the same operations in the same order; bit for bit on this CPU); a value that does
+    not divide the 10 sub-steps is refused with the field's name."""
+    from uva_jax.envs import pusht_physics as phys
+
+    state = np.asarray(samplers.states_for_seeds([100001]))[0]
+    block = jnp.concatenate([geo.legacy_origin(state[2:4], state[4]), state[4:5]])
+    data = phys.make_data(block, jnp.asarray(state[:2]))
+    target = jnp.asarray(state[2:4] + np.array([-60.0, 10.0]), jnp.float32)  # into the T
+    out = []
+    for unroll in (1, 2):
+        f = jax.jit(lambda d, p, v, u=unroll: phys.physics_step(d, p, v, target, unroll=u))
+        d, p, v = data, jnp.asarray(state[:2]), jnp.zeros(2)
+        for _ in range(2):
+            d, p, v = f(d, p, v)
+        out.append((np.asarray(d.qpos), np.asarray(d.qvel), np.asarray(p)))
+    for a, b in zip(out[1], out[0], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.abs(out[0][0][2:5] - np.asarray(data.qpos[2:5])).max() > 0  # the push moved the T
+    with pytest.raises(ValueError, match="substep_unroll"):
+        phys.physics_step(data, jnp.zeros(2), jnp.zeros(2), target, unroll=3)
