@@ -2,7 +2,7 @@
 ``Policy.infer`` (uint8 numpy frames in, env-unit numpy actions out) against the same compiled
 program called with inputs already on the device, new ones each call or the same ones every call.
 
-    python benchmarks/policy_host.py [--config paper --dtype bf16 --batch 1 --steps 16 --reps 50]
+    python benchmarks/policy_host.py [--config paper --dtype bf16 --batch 1 --steps 16 --reps 50] [--streaming]
 
 Rows (median / p90 / min ms):
 - ``infer``: ``Policy.infer`` as a client calls it;
@@ -11,7 +11,9 @@ Rows (median / p90 / min ms):
   then the program and ``block_until_ready``;
 - ``program, same inputs``: the same device buffers every call;
 - ``dispatch, same inputs``: until the program call returns (before the device finishes);
-- ``actions to host``: ``np.asarray`` of a finished output.
+- ``actions to host``: ``np.asarray`` of a finished output;
+- with ``--streaming``: the streaming policy's call and its program with new / new-moments-only /
+  the same device inputs (``measure_streaming``).
 
 On a GPU, XLA's command buffers (CUDA graphs) are re-recorded when a buffer they use moved, so
 "new" against "same" inputs shows what moving inputs cost. Prints the device it ran on.
@@ -39,7 +41,7 @@ from policy_latency import DTYPES, device_label, host_init, stats  # noqa: E402
 from uva_jax.configs_io import load_config, model_config  # noqa: E402
 from uva_jax.data.transforms import MinMaxNormalizer  # noqa: E402
 from uva_jax.models.uva import UVA  # noqa: E402
-from uva_jax.serving.policy import Policy, window_from_config  # noqa: E402
+from uva_jax.serving.policy import Policy, StreamingPolicy, window_from_config  # noqa: E402
 
 
 def _ms(fn, reps: int) -> list[float]:
@@ -83,6 +85,52 @@ def measure(pol: Policy, batch: int, reps: int, seed: int = 0) -> list[dict]:
     return [{"what": w, **stats(ts)} for w, ts in rows]
 
 
+def measure_streaming(pol: Policy, batch: int, reps: int, seed: int = 0) -> list[dict]:
+    """The streaming policy's steady-state call (``StreamingPolicy``: push ``n_action_steps`` frames,
+    then infer; it encodes only the new frames), and its compiled encode + sample program with
+    device inputs that are new each call (as in the loop: the cached moments are the outputs of
+    earlier calls), with only the cached moments new, and with the same inputs every call."""
+    lay = pol.layout
+    s = lay.image_size
+    rng = np.random.default_rng(seed)
+    frame = rng.integers(0, 256, (batch, s, s, 3), dtype=np.uint8)
+    sp = StreamingPolicy(pol)
+    sp.push(frame)
+    seen: list = []
+    program = sp._program
+    sp._program = lambda order, args: seen.append((order, args)) or program(order, args)  # type: ignore[method-assign]
+
+    def call(i):
+        for _ in range(pol.n_action_steps):
+            sp.push(frame)
+        return sp.infer(key=i)
+
+    for i in range(8):  # past the first calls' shorter histories: the steady-state program is compiled
+        call(i)
+    rows = [("streaming infer (push + infer)", _ms(call, reps))]
+    order, args = seen[-1]
+    if order is None:
+        raise SystemExit("policy_host --streaming: the steady-state call encoded no frame")
+    fn = program(order, args)
+    leaves, frames, cached, extras, _ = args
+    dev = pol.device
+    fresh = [
+        jax.device_put((frames, tuple(np.asarray(c) for c in cached), pol._key_input(i)), dev) for i in range(reps)
+    ]
+    jax.block_until_ready(fresh)
+
+    def run(i, which):
+        f, c, k = fresh[i if "f" in which else 0]
+        c = fresh[i][1] if "c" in which else c
+        return jax.block_until_ready(fn(leaves, f, c, extras, k))
+
+    rows.append(("streaming program, new inputs", _ms(lambda i: run(i, "fc"), reps)))
+    rows.append(("streaming program, new moments", _ms(lambda i: run(i, "c"), reps)))
+    run(0, "")
+    rows.append(("streaming program, same inputs", _ms(lambda i: run(i, ""), reps)))
+    return [{"what": w, **stats(ts)} for w, ts in rows]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default="paper")
@@ -92,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=16)
     p.add_argument("--reps", type=int, default=50)
     p.add_argument("--set", action="append", default=[], help="config override k=v (repeatable)")
+    p.add_argument("--streaming", action="store_true", help="also the streaming policy's rows (measure_streaming)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if a.reps < 1 or a.batch < 1 or a.steps < 1:
@@ -106,12 +155,14 @@ def main(argv: list[str] | None = None) -> int:
     pol = Policy(model, params, norm, **window_from_config(exp), num_steps=a.steps)
     device, _ = device_label()
     rows = measure(pol, a.batch, a.reps)
+    if a.streaming:
+        rows += measure_streaming(pol, a.batch, a.reps)
     print(
         f"device: {device} | jax {jax.__version__} | {a.config} {a.dtype} B={a.batch} {a.steps} steps | reps {a.reps}"
     )
-    print(f"{'what':<24}{'median ms':>11}{'p90 ms':>9}{'min ms':>9}")
+    print(f"{'what':<34}{'median ms':>11}{'p90 ms':>9}{'min ms':>9}")
     for r in rows:
-        print(f"{r['what']:<24}{r['median_ms']:>11.3f}{r['p90_ms']:>9.3f}{r['min_ms']:>9.3f}")
+        print(f"{r['what']:<34}{r['median_ms']:>11.3f}{r['p90_ms']:>9.3f}{r['min_ms']:>9.3f}")
     if a.json:
         head = {"device": device, "jax": jax.__version__, "config": a.config, "dtype": a.dtype}
         Path(a.json).write_text(json.dumps({**head, "batch": a.batch, "steps": a.steps, "rows": rows}, indent=1))

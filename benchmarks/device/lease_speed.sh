@@ -24,6 +24,8 @@
 #   (run 14, session 28: the variadic GroupNorm reduction was 5x slower, reverted; the cuDNN dropout step aborted
 #   recording into a CUDA graph, now compiled without cuDNN command buffers), then:
 #   STAGES="official_train train_cudnn_dropout official_latency_b1 latency_b1 eval50"
+#   (run 15 ran it; eval50 now runs the pipelined loop, benchmarks/eval_speed.py's new default), next:
+#   STAGES="official_latency_b1 latency_b1 host_b1_streaming eval50 official_train ours_train"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
@@ -220,6 +222,10 @@ stage() {
       --variant model.trunk.attention=cudnn_dropout,model.trunk.dropout_rng=hash \
       --profile /tmp/prof_train_cd --json "$D/train_step_cudnn_dropout.json" ;;
     cudnn_probe) run cudnn_dropout_probe 120 python benchmarks/cudnn_dropout.py --json "$D/cudnn_dropout.json" ;;
+    # session 28: does the streaming B = 1 call pay for its cached moments being new buffers each call
+    # (command buffers re-recorded)? Its program with new / new-moments-only / the same inputs
+    host_b1_streaming) run host_b1_streaming 150 python benchmarks/policy_host.py --config paper --dtype bf16 \
+      --batch 1 --steps 16 --streaming --json "$D/policy_host_b1_streaming.json" ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;
