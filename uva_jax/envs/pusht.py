@@ -52,8 +52,9 @@ class PushTConfig:
     # quasistatic (the T at rest before every sub-step) | pymunk (Chipmunk's sub-step order, the T's
     # velocity carried across sub-steps and env steps; see pusht_physics)
     dynamics: str = phys.DEFAULT_DYNAMICS
-    # physics sub-steps per loop iteration (a divisor of 10; 10 = the loop unrolled): same values,
-    # fewer host-driven loop iterations on a GPU (pusht_physics.physics_step)
+    # physics sub-steps per loop iteration (a divisor of 10; 10 = the loop unrolled): the same
+    # operations, fewer host-driven loop iterations on a GPU; float rounding may differ where XLA
+    # fuses across sub-steps (pusht_physics.physics_step; +3 % env-steps/s on an H200, RESULTS)
     substep_unroll: int = 1
 
 

@@ -273,7 +273,9 @@ def physics_step(
     physics data (T pose in ``qpos[2:5]``, metres/radians; its carried velocity in ``qvel[2:5]``
     for ``"pymunk"``) and the agent's position/velocity. ``unroll``: sub-steps per iteration of the
     sub-step loop (``PushTConfig.substep_unroll``; 10 = no loop). The same operations in the same
-    order: on a GPU, fewer loop iterations for the host to drive and fusions across sub-steps."""
+    order: on a GPU, fewer loop iterations for the host to drive and fusions across sub-steps,
+    whose float rounding may differ (unroll 10 moved qpos by up to 9e-4 after 32 CPU env steps of
+    contact-rich pushes; 2 and 5 gave the loop's values bit for bit)."""
     _check(dynamics)
     if not 1 <= unroll <= geo.SUBSTEPS or geo.SUBSTEPS % unroll:
         raise ValueError(f"PushT substep_unroll: expected a divisor of {geo.SUBSTEPS}, got {unroll}")
