@@ -38,7 +38,8 @@ class MJXBackend:
     """``graph_loops``: on a GPU, compile the chunk with :data:`GRAPH_LOOP_OPTIONS` (else its loops
     are driven from the host: the dispatching thread waits until the chunk's last iteration).
     ``step_unroll``: env steps per iteration of the chunk's loop (``True``: no loop); the same
-    operations (float rounding may differ where XLA fuses across steps). With ``PushTConfig.substep_unroll`` it sets how many loop iterations a chunk has."""
+    operations (float rounding may differ where XLA fuses across steps). With
+    ``PushTConfig.substep_unroll`` it sets how many loop iterations a chunk has."""
 
     def __init__(self, env: Any, shard: bool = True, graph_loops: bool = False, step_unroll: int | bool = 1):
         self.env = env
