@@ -25,7 +25,7 @@
 #   recording into a CUDA graph, now compiled without cuDNN command buffers), then:
 #   STAGES="official_train train_cudnn_dropout official_latency_b1 latency_b1 eval50"
 #   (run 15 ran it; eval50 now runs the pipelined loop, benchmarks/eval_speed.py's new default), next:
-#   STAGES="official_latency_b1 latency_b1 host_b1_streaming eval50 official_train ours_train"
+#   STAGES="official_latency_b1 latency_b1 host_b1 host_b1_streaming host_b1_mm eval50 official_train ours_train"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
@@ -226,6 +226,12 @@ stage() {
     # (command buffers re-recorded)? Its program with new / new-moments-only / the same inputs
     host_b1_streaming) run host_b1_streaming 150 python benchmarks/policy_host.py --config paper --dtype bf16 \
       --batch 1 --steps 16 --streaming --json "$D/policy_host_b1_streaming.json" ;;
+    # the VAE's small convolutions as matmuls shortened the B = 1 device span but lengthened the call (run 12):
+    # is that the bigger CUDA graphs being re-recorded for new input buffers? Same vs new inputs with them
+    host_b1_mm) for rows in 4096 16384; do
+        run host_b1_mm$rows 150 python benchmarks/policy_host.py --config paper --dtype bf16 --batch 1 --steps 16 \
+          --set model.vae.conv_matmul_rows=$rows --json "$D/policy_host_b1_mm$rows.json"
+      done ;;
     hlo_b50) run hlo_b50 150 python benchmarks/policy_hlo.py --config paper --dtype bf16 --batch 50 --steps 100 \
       --out "$D/policy_hlo_b50.txt" ;;
     *) echo "unknown stage $1" >>"$D/progress.txt" ;;
