@@ -119,15 +119,15 @@ def measure_streaming(pol: Policy, batch: int, reps: int, seed: int = 0) -> list
     ]
     jax.block_until_ready(fresh)
 
-    def run(i, which):
-        f, c, k = fresh[i if "f" in which else 0]
-        c = fresh[i][1] if "c" in which else c
+    def run(i: int, new_frames: bool, new_moments: bool):
+        f, _, k = fresh[i if new_frames else 0]
+        c = fresh[i if new_moments else 0][1]
         return jax.block_until_ready(fn(leaves, f, c, extras, k))
 
-    rows.append(("streaming program, new inputs", _ms(lambda i: run(i, "fc"), reps)))
-    rows.append(("streaming program, new moments", _ms(lambda i: run(i, "c"), reps)))
-    run(0, "")
-    rows.append(("streaming program, same inputs", _ms(lambda i: run(i, ""), reps)))
+    rows.append(("streaming program, new inputs", _ms(lambda i: run(i, True, True), reps)))
+    rows.append(("streaming program, new moments", _ms(lambda i: run(i, False, True), reps)))
+    run(0, False, False)
+    rows.append(("streaming program, same inputs", _ms(lambda i: run(i, False, False), reps)))
     return [{"what": w, **stats(ts)} for w, ts in rows]
 
 

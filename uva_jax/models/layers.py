@@ -111,19 +111,18 @@ gelu_exact.defvjp(_gelu_fwd, _gelu_bwd)
 
 
 class GroupNorm(nnx.GroupNorm):
-    """``nnx.GroupNorm`` (same parameters, same output dtype) whose statistics are two independent sums (one pass).
+    """``nnx.GroupNorm`` (same parameters, same output dtype) whose statistics take one pass over ``x``.
 
     Flax's exact variance (``use_fast_variance=False``) is two dependent reductions, the mean and
     then ``mean((x - mean)^2)``: on a GPU two passes over the activation, which at the VAE's 256²
     levels are memory-bound (issue 24, run 6). Here both sums are over ``d = x - s`` with ``s`` one
     element of each group (a shift, held constant in the gradient): ``mean = s + E[d]``, ``var =
-    E[d^2] - E[d]^2``, two sibling sums (one variadic reduction ran ~5x slower on an H100, run
-    14 in docs/RESULTS.md, and is less exact on XLA:CPU); the shift keeps the
-    cancellation of the one-pass formula to ``(mean - s)^2 / var``, which is O(1) for a sample of
-    the group, instead of ``mean^2 / var``. Computed in float32 at least, as flax
-    does; a mask, explicit reduction axes or a named axis fall back to ``nnx.GroupNorm``, and so
-    does ``one_pass=False`` (``None``: one pass where the call is traced for a GPU,
-    :func:`trace_platform`).
+    E[d^2] - E[d]^2``, two independent sibling means (one variadic reduction of both ran ~5x slower
+    on an H100: run 14 in docs/RESULTS.md); the shift keeps the cancellation of the one-pass
+    formula to ``(mean - s)^2 / var``, which is O(1) for a sample of the group, instead of
+    ``mean^2 / var``. Computed in float32 at least, as flax does; a mask, explicit reduction axes
+    or a named axis fall back to ``nnx.GroupNorm``, and so does ``one_pass=False`` (``None``: one
+    pass where the call is traced for a GPU, :func:`trace_platform`).
     """
 
     def __init__(self, *args: Any, one_pass: bool | None = True, **kwargs: Any):
@@ -145,12 +144,10 @@ class GroupNorm(nnx.GroupNorm):
         first = (slice(None), *(slice(0, 1) for _ in range(g.ndim - 3)), slice(None), slice(0, 1))
         shift = jax.lax.stop_gradient(g[first])
         d = g - shift
-        # two sibling sums, not one variadic reduce: XLA:GPU emits a variadic reduce as a slow loop
+        # two sibling means, not one variadic reduce: XLA:GPU emits a variadic reduce as a slow loop
         # (7.1 ms vs 2 x ~0.7 ms for a 256^2 norm on an H100, docs/RESULTS.md run 14)
-        s1, s2 = jnp.sum(d, axes), jnp.sum(d * d, axes)
-        n = math.prod(d.shape[a] for a in axes)
-        kept = [1 if a in axes else d.shape[a] for a in range(d.ndim)]
-        m1, m2 = (v.reshape(kept) / n for v in (s1, s2))
+        m1 = jnp.mean(d, axes, keepdims=True)
+        m2 = jnp.mean(d * d, axes, keepdims=True)
         mul = jax.lax.rsqrt(jnp.maximum(m2 - m1 * m1, 0.0) + self.epsilon)
         y = ((d - m1) * mul).reshape(x.shape)
         if scale is not None:
