@@ -32,6 +32,8 @@
 #   next: is the +CONVOLUTION call's ~1.7 ms of host time the one big graph updated for new input buffers
 #   (policy_host's same-vs-new inputs), and the eval with small_linalg on an H100:
 #   STAGES="host_b1_conv host_b1_streaming eval50_s official_latency_b1 latency_b1 latency_b1_conv eval50_conv"
+#   session 32 (no code change since run 16; the eval on an H100 first, 4 warm runs):
+#   STAGES="eval50_w4 official_latency_b1 latency_b1 host_b1_conv latency_b1_conv host_b1_streaming eval50_conv"
 #
 # Stages (logs, JSON rows and a progress line each under /tmp/l24):
 #   1. train step: official PyTorch fp16 step (B=32), then ours `paper` with the Pallas flash attention
@@ -250,6 +252,9 @@ stage() {
       --json "$D/policy_latency_b1_conv.json" ;;
     eval50_s) run eval50_s 200 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
       --steps 100 --policies streaming --warm 2 --compilation-cache "$CACHE" --json "$D/eval_speed_s.json" ;;
+    # session 32: the same with 4 warm runs (the spread of the warm time around the 5 s bar)
+    eval50_w4) run eval50_w4 220 python benchmarks/eval_speed.py --config paper --episodes 50 --dtypes bf16 \
+      --steps 100 --policies streaming --warm 4 --compilation-cache "$CACHE" --json "$D/eval_speed_w4.json" ;;
     eval50_conv) run eval50_conv 200 env XLA_FLAGS="$CONV" python benchmarks/eval_speed.py --config paper \
       --episodes 50 --dtypes bf16 --steps 100 --policies streaming --warm 2 --compilation-cache "$CACHE" \
       --json "$D/eval_speed_conv.json" ;;
