@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
 # Download the wheels a GPU device run needs that its image lacks (it has jax 0.11.2, flax,
 # optax, orbax, chex, einops, numpy, imageio, msgpack; nothing else, and no network).
-# Usage: launch/fetch_device_wheels.sh [DEST=.wheels]   then carry DEST to the device and run
+# Usage: launch/fetch_device_wheels.sh [--no-pygame] [DEST=.wheels]   then carry DEST to the device and run
 #        pip install --no-index --no-deps DEST/*.whl && pip install --no-deps -e .
+# --no-pygame leaves out pygame (14 MB; only gym-pusht's renderer, the cross-simulator reference, imports it),
+# so that DEST + .official + the tracked tree fit a device call's 64 MiB carry (benchmarks/device/lease_speed.sh).
 set -euo pipefail
+no_pygame=0
+if [ "${1:-}" = "--no-pygame" ]; then no_pygame=1; shift; fi
 dest=${1:-.wheels}
 mkdir -p "$dest"
 py=$(.ci/find_python.sh)
@@ -22,6 +26,7 @@ pkgs=(ml_collections absl-py PyYAML tqdm pytest pluggy iniconfig pytest-xdist ex
   googleapis-common-protos termcolor toml)
 args=()
 for p in "${pkgs[@]}"; do
+  if [ "$no_pygame" = 1 ] && [ "$p" = pygame ]; then rm -f "$dest"/pygame-*.whl; continue; fi
   pin=$(grep -i -E "^${p//-/[-_]}==" constraints.txt || true)
   args+=("${pin:-$p}")
 done
