@@ -44,8 +44,8 @@
 #   4. our policy latency, bf16 (B = 1, 56; streaming; per-part breakdown with roofline floors);
 #   5. our policy latency, fp32 at B = 1 (the official precision);
 #   6. if time is left: our default XLA attention step from the latent cache (the pre-change row).
-# Needs (carried): .wheels (launch/fetch_device_wheels.sh --no-pygame: with pygame the carry passes 64 MiB), .official (benchmarks/official/fetch_official.sh
-# + fetch_wheels.sh).
+# Needs (carried): .wheels (launch/fetch_device_wheels.sh --no-pygame: with pygame the carry passes 64 MiB),
+# .official (benchmarks/official/fetch_official.sh + fetch_wheels.sh).
 set -uo pipefail
 D=/tmp/l24
 if [ "${1:-}" = "--wait" ]; then  # poll: wait up to N s for the run to finish, then return what it has

@@ -158,23 +158,21 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 # The report's "What to expect" per preset (for the preset's own sizes; flags that change them void it).
+_EXPECT_HEAD = (
+    "At this size ({size}) the policy uses its observation (a clear shuffled-history gap above) and moves the "
+    "block, but does not solve PushT: "
+)
 EXPECT: dict[str, str] = {
-    "demo": (
-        "At this size (a tiny model, 64 demonstrations, minutes of CPU training) the policy uses its "
-        "observation (a clear shuffled-history gap above) and moves the block, but does not solve PushT: "
-        "expect a mean score of 0.11-0.17 against about 0.1 for holding still, no successes, and blurry "
-        "predicted frames. A diffusion policy that sees the true state scores 0.24 after 160 k training "
-        "samples of these demos and 0.64 after 5 M; this run sees 64 k "
-        '(docs/RESULTS.md "Samples, not the data").'
-    ),
-    "cpu-hour": (
-        "At this size (a tiny model, 192 demonstrations, ~25 minutes of CPU training) the policy uses its "
-        "observation (a clear shuffled-history gap above) and moves the block, but does not solve PushT: "
-        "expect a mean score of about 0.21 on the 50 seeds against 0.076 for holding still, no successes. "
-        "A diffusion policy that sees the true state scores 0.30 after this run's 480 k training samples "
-        "of such demos, and 0.37-0.56 after 1.6-1.8 M; the tiny UVA at batch 32 for 50,000 steps (1.6 M, "
-        '~51 minutes) scored 0.226 (docs/RESULTS.md "Batch size and run length at the CPU budgets").'
-    ),
+    "demo": _EXPECT_HEAD.format(size="a tiny model, 64 demonstrations, minutes of CPU training")
+    + "expect a mean score of 0.11-0.17 against about 0.1 for holding still, no successes, and blurry "
+    "predicted frames. A diffusion policy that sees the true state scores 0.24 after 160 k training "
+    "samples of these demos and 0.64 after 5 M; this run sees 64 k "
+    '(docs/RESULTS.md "Samples, not the data").',
+    "cpu-hour": _EXPECT_HEAD.format(size="a tiny model, 192 demonstrations, ~25 minutes of CPU training")
+    + "expect a mean score of about 0.21 on the 50 seeds against 0.076 for holding still, no successes. "
+    "A diffusion policy that sees the true state scores 0.30 after this run's 480 k training samples "
+    "of such demos, and 0.37-0.56 after 1.6-1.8 M; the tiny UVA at batch 32 for 50,000 steps (1.6 M, "
+    '~51 minutes) scored 0.226 (docs/RESULTS.md "Batch size and run length at the CPU budgets").',
 }
 
 
